@@ -1,0 +1,179 @@
+/*
+ * pydnet.h: the public C API of pydnet-engine, an inference engine for PyD-Net
+ * (Poggi et al., "Towards real-time unsupervised monocular depth estimation on CPU", IROS 2018).
+ *
+ * Lifecycle: load a model (from a file or a memory buffer), create one workspace per thread that
+ * runs inference, call pydnet_infer as often as needed, free the workspaces, then the model.
+ * A model is read-only after loading: any number of threads may run inference on one model at
+ * once, each with its own workspace. There is no global mutable state.
+ *
+ * Errors: every fallible function returns a pydnet_status and, when `error` is not NULL, fills it
+ * with the status and a message saying what was wrong. Nothing aborts or exits the process.
+ *
+ * Pointers: unless written otherwise, a pointer argument is only read or written during the call
+ * and not kept.
+ */
+#ifndef PYDNET_H
+#define PYDNET_H
+
+#include <stddef.h>
+#include <stdint.h>
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+#if defined(_WIN32) && defined(PYDNET_BUILD_SHARED)
+#define PYDNET_API __declspec(dllexport)
+#elif defined(__GNUC__)
+#define PYDNET_API __attribute__((visibility("default")))
+#else
+#define PYDNET_API
+#endif
+
+/* The lines between the CDEF markers are read by the Python binding's build (cffi) as they are:
+ * no preprocessor directives there except integer #defines. */
+/* PYDNET_CDEF_BEGIN */
+#define PYDNET_FORMAT_VERSION 1
+#define PYDNET_MAX_LEVELS 8
+#define PYDNET_ERROR_MESSAGE_SIZE 256
+
+typedef enum pydnet_status {
+    PYDNET_OK = 0,
+    PYDNET_ERROR_INVALID_ARGUMENT = 1, /* a caller error: NULL pointer, size, level, NaN input */
+    PYDNET_ERROR_UNSUPPORTED = 2,      /* valid, but not supported by this build */
+    PYDNET_ERROR_OUT_OF_MEMORY = 3,
+    PYDNET_ERROR_IO = 4,               /* the file could not be opened or read */
+    PYDNET_ERROR_BAD_MAGIC = 5,        /* not a weights.bin file */
+    PYDNET_ERROR_BAD_VERSION = 6,      /* a format version this build does not read */
+    PYDNET_ERROR_TRUNCATED = 7,        /* the file is shorter than it says */
+    PYDNET_ERROR_CHECKSUM = 8,         /* the CRC-32 of the contents does not match */
+    PYDNET_ERROR_BAD_DESCRIPTOR = 9,   /* an architecture field out of range */
+    PYDNET_ERROR_BAD_TENSOR = 10,      /* a tensor table entry: name, dtype, shape, range */
+    PYDNET_ERROR_BAD_VALUE = 11        /* a NaN or infinite weight */
+} pydnet_status;
+
+typedef enum pydnet_padding {
+    PYDNET_PADDING_TORCH = 0,   /* pad 1 on every side, as nn.Conv2d(padding=1) */
+    PYDNET_PADDING_TF_SAME = 1  /* TensorFlow 'SAME': stride 2 on an even size pads 0 before, 1 after */
+} pydnet_padding;
+
+typedef enum pydnet_resize {
+    PYDNET_RESIZE_HALF_PIXEL = 0, /* src = (dst + 0.5) * in / out - 0.5, as torch align_corners=False */
+    PYDNET_RESIZE_TF_LEGACY = 1   /* src = dst * in / out, as TF1 resize_images */
+} pydnet_resize;
+
+#define PYDNET_FLAG_UNTRAINED 1
+
+typedef struct pydnet_error {
+    int32_t status;                            /* a pydnet_status */
+    char message[PYDNET_ERROR_MESSAGE_SIZE];   /* NUL-terminated */
+} pydnet_error;
+
+/* The architecture descriptor of a loaded model (see docs/weights-format.md). */
+typedef struct pydnet_info {
+    int32_t format_version;
+    int32_t num_levels;
+    int32_t encoder_channels[PYDNET_MAX_LEVELS]; /* 0 past num_levels */
+    int32_t decoder_channels[4];
+    int32_t upsampler_channels;
+    int32_t padding;            /* a pydnet_padding */
+    int32_t resize;             /* a pydnet_resize */
+    float leaky_alpha;
+    float output_scale;
+    int32_t input_height;       /* the nominal input size the model was trained at */
+    int32_t input_width;
+    uint32_t flags;             /* PYDNET_FLAG_UNTRAINED */
+    int32_t tensor_count;
+    int64_t parameter_count;
+} pydnet_info;
+
+typedef struct pydnet_options {
+    int32_t threads;            /* OpenMP threads per inference; 0 = all cores */
+} pydnet_options;
+
+typedef struct pydnet_model pydnet_model;
+typedef struct pydnet_workspace pydnet_workspace;
+
+/* A view of one layer's output, passed to a pydnet_layer_hook. `data` points into the workspace
+ * and is valid only during the hook call. Element (y, x, c) is data[(y * width + x) * pixel_stride + c]. */
+typedef struct pydnet_tensor_view {
+    const char *name;           /* e.g. "pyramid.conv1a", "L3.estimator.disp4", "L3.upsampler", "L1.disparity" */
+    int32_t height;
+    int32_t width;
+    int32_t channels;
+    int32_t pixel_stride;       /* floats from one pixel to the next */
+    const float *data;
+} pydnet_tensor_view;
+
+typedef void (*pydnet_layer_hook)(void *user_data, const pydnet_tensor_view *view);
+
+/* A static string naming a status, e.g. "PYDNET_ERROR_CHECKSUM". */
+PYDNET_API const char *pydnet_status_string(pydnet_status status);
+
+/* Sets `options` to the defaults (threads = 0: all cores). */
+PYDNET_API void pydnet_options_init(pydnet_options *options);
+
+/* Loads a weights.bin file. `options` may be NULL for the defaults. On success *model is a new
+ * model owned by the caller (free it with pydnet_free); on failure *model is NULL. */
+PYDNET_API pydnet_status pydnet_load_from_file(const char *path, const pydnet_options *options,
+                                               pydnet_model **model, pydnet_error *error);
+
+/* Loads a weights.bin image from memory. The buffer is not kept: the model holds its own copy of
+ * the parameters, repacked for the kernels. */
+PYDNET_API pydnet_status pydnet_load_from_memory(const void *data, size_t size,
+                                                 const pydnet_options *options,
+                                                 pydnet_model **model, pydnet_error *error);
+
+/* Frees a model; NULL is allowed. Free its workspaces first. */
+PYDNET_API void pydnet_free(pydnet_model *model);
+
+/* Copies the model's descriptor into *info. */
+PYDNET_API pydnet_status pydnet_get_info(const pydnet_model *model, pydnet_info *info);
+
+/* The number of threads one inference on this model uses. */
+PYDNET_API int32_t pydnet_get_threads(const pydnet_model *model);
+
+/* Creates a workspace for inference on `model`: the scratch memory of one inference at a time.
+ * It grows to the largest input size used and is then reused without allocating. The model must
+ * outlive it. */
+PYDNET_API pydnet_status pydnet_workspace_create(const pydnet_model *model,
+                                                 pydnet_workspace **workspace, pydnet_error *error);
+
+/* Frees a workspace; NULL is allowed. */
+PYDNET_API void pydnet_workspace_free(pydnet_workspace *workspace);
+
+/* Runs PyD-Net at `level` (1 = half resolution .. num_levels) on an RGB image.
+ *  image:     height x width x 3 floats, interleaved RGB in [0, 1]; height and width are positive
+ *             multiples of 2^num_levels (the network's input size, not necessarily the nominal one).
+ *  disparity: out_height x out_width floats, written with the level's disparity resized (bilinear,
+ *             the model's resize convention) from (height, width) / 2^level to the output size.
+ * Only the decoders of levels num_levels .. level run. `workspace` must have been created for
+ * `model` and be used by one thread at a time. */
+PYDNET_API pydnet_status pydnet_infer(const pydnet_model *model, pydnet_workspace *workspace,
+                                      const float *image, int32_t height, int32_t width,
+                                      int32_t level, float *disparity, int32_t out_height,
+                                      int32_t out_width, pydnet_error *error);
+
+/* pydnet_infer, calling `hook` (if not NULL) with every layer's output as soon as it is computed,
+ * in execution order. For checking against a reference; `hook` must not call into the model. */
+PYDNET_API pydnet_status pydnet_infer_with_hook(const pydnet_model *model,
+                                                pydnet_workspace *workspace, const float *image,
+                                                int32_t height, int32_t width, int32_t level,
+                                                float *disparity, int32_t out_height,
+                                                int32_t out_width, pydnet_layer_hook hook,
+                                                void *user_data, pydnet_error *error);
+
+/* Bilinear resize of an interleaved image (src_height x src_width x channels floats) to
+ * dst_height x dst_width x channels, with a pydnet_resize convention. For preparing network input. */
+PYDNET_API pydnet_status pydnet_resize_image(const float *src, int32_t src_height,
+                                             int32_t src_width, int32_t channels, float *dst,
+                                             int32_t dst_height, int32_t dst_width, int32_t mode,
+                                             int32_t threads, pydnet_error *error);
+/* PYDNET_CDEF_END */
+
+#ifdef __cplusplus
+}
+#endif
+
+#endif /* PYDNET_H */

@@ -1,0 +1,69 @@
+/* internal.h: the model and workspace structures shared by the library's translation units. */
+#ifndef PYD_INTERNAL_H
+#define PYD_INTERNAL_H
+
+#include <stdarg.h>
+#include <stddef.h>
+#include <stdint.h>
+
+#include "../include/pydnet.h"
+#include "../kernels/kernels.h"
+
+/* Alignment of every buffer the library allocates: a cache line, and an AVX-512 vector. */
+#define PYD_ALIGNMENT 64
+
+/* The kernels one model uses, picked at load time. */
+typedef struct pyd_kernel_table {
+    const char *isa;        /* "scalar", ... */
+    pyd_gemm_fn gemm;
+} pyd_kernel_table;
+
+typedef struct pyd_conv_layer {
+    int32_t in_channels, out_channels;
+    float *weights;         /* packed [(ky, kx, ci)][cout], inside the model's arena */
+    float *bias;
+} pyd_conv_layer;
+
+typedef struct pyd_deconv_layer {
+    int32_t in_channels, out_channels;
+    float *weights;         /* packed [ci][(dy, dx, co)] */
+    float *bias;
+} pyd_deconv_layer;
+
+struct pydnet_model {
+    pydnet_info info;
+    int32_t threads;
+    const pyd_kernel_table *kernels;
+    pyd_conv_layer encoder[PYDNET_MAX_LEVELS][2];      /* conv{i}a (stride 2), conv{i}b */
+    pyd_conv_layer decoder[PYDNET_MAX_LEVELS][4];      /* L{k}.estimator.disp3..disp6 */
+    pyd_deconv_layer upsampler[PYDNET_MAX_LEVELS];     /* L{k}.upsampler, k >= 2 */
+    void *arena;            /* one allocation holding every packed tensor */
+};
+
+struct pydnet_workspace {
+    const pydnet_model *model;
+    void *buffer;           /* aligned, `capacity` bytes */
+    size_t capacity;
+};
+
+/* Writes a formatted message into error (which may be NULL) and returns status. */
+pydnet_status pyd_set_error(pydnet_error *error, pydnet_status status, const char *format, ...)
+#if defined(__GNUC__)
+    __attribute__((format(printf, 3, 4)))
+#endif
+    ;
+
+void *pyd_aligned_alloc(size_t size);
+void pyd_aligned_free(void *pointer);
+
+/* Reads and validates a weights.bin image into a new model (loader.c). */
+pydnet_status pyd_parse_model(const uint8_t *data, size_t size, pydnet_model *model,
+                              pydnet_error *error);
+
+/* Output size and leading pad of a 3x3 convolution under a padding convention. */
+void pyd_conv3x3_geometry(int32_t in, int32_t stride, int32_t padding, int32_t *out,
+                          int32_t *pad_before);
+
+const pyd_kernel_table *pyd_select_kernels(void);
+
+#endif /* PYD_INTERNAL_H */

@@ -1,0 +1,477 @@
+/* model.c: the public API: loading, workspaces and the forward pass. */
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "internal.h"
+
+#define MAX_IMAGE_SIDE 16384
+#define MAX_FILE_SIZE ((long)1 << 30)
+
+/* ---------------------------------------------------------------- errors and memory */
+
+const char *pydnet_status_string(pydnet_status status) {
+    switch (status) {
+    case PYDNET_OK: return "PYDNET_OK";
+    case PYDNET_ERROR_INVALID_ARGUMENT: return "PYDNET_ERROR_INVALID_ARGUMENT";
+    case PYDNET_ERROR_UNSUPPORTED: return "PYDNET_ERROR_UNSUPPORTED";
+    case PYDNET_ERROR_OUT_OF_MEMORY: return "PYDNET_ERROR_OUT_OF_MEMORY";
+    case PYDNET_ERROR_IO: return "PYDNET_ERROR_IO";
+    case PYDNET_ERROR_BAD_MAGIC: return "PYDNET_ERROR_BAD_MAGIC";
+    case PYDNET_ERROR_BAD_VERSION: return "PYDNET_ERROR_BAD_VERSION";
+    case PYDNET_ERROR_TRUNCATED: return "PYDNET_ERROR_TRUNCATED";
+    case PYDNET_ERROR_CHECKSUM: return "PYDNET_ERROR_CHECKSUM";
+    case PYDNET_ERROR_BAD_DESCRIPTOR: return "PYDNET_ERROR_BAD_DESCRIPTOR";
+    case PYDNET_ERROR_BAD_TENSOR: return "PYDNET_ERROR_BAD_TENSOR";
+    case PYDNET_ERROR_BAD_VALUE: return "PYDNET_ERROR_BAD_VALUE";
+    }
+    return "PYDNET_ERROR_UNKNOWN";
+}
+
+pydnet_status pyd_set_error(pydnet_error *error, pydnet_status status, const char *format, ...) {
+    if (error != NULL) {
+        va_list args;
+        va_start(args, format);
+        error->status = (int32_t)status;
+        vsnprintf(error->message, sizeof error->message, format, args);
+        va_end(args);
+    }
+    return status;
+}
+
+static pydnet_status set_ok(pydnet_error *error) {
+    if (error != NULL) {
+        error->status = PYDNET_OK;
+        error->message[0] = '\0';
+    }
+    return PYDNET_OK;
+}
+
+void *pyd_aligned_alloc(size_t size) {
+    if (size == 0) {
+        size = PYD_ALIGNMENT;
+    }
+    /* C11 aligned_alloc needs a size that is a multiple of the alignment. */
+    if (size > SIZE_MAX - PYD_ALIGNMENT) {
+        return NULL;
+    }
+    size = (size + PYD_ALIGNMENT - 1) / PYD_ALIGNMENT * PYD_ALIGNMENT;
+    return aligned_alloc(PYD_ALIGNMENT, size);
+}
+
+void pyd_aligned_free(void *pointer) { free(pointer); }
+
+/* ---------------------------------------------------------------- loading */
+
+void pydnet_options_init(pydnet_options *options) {
+    if (options != NULL) {
+        options->threads = 0;
+    }
+}
+
+static int32_t default_threads(void) {
+#ifdef _OPENMP
+    const int n = omp_get_num_procs();
+    return n > 0 ? (int32_t)n : 1;
+#else
+    return 1;
+#endif
+}
+
+pydnet_status pydnet_load_from_memory(const void *data, size_t size, const pydnet_options *options,
+                                      pydnet_model **model, pydnet_error *error) {
+    if (model == NULL) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT, "model must not be NULL");
+    }
+    *model = NULL;
+    if (data == NULL) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT, "data must not be NULL");
+    }
+    pydnet_options opts;
+    pydnet_options_init(&opts);
+    if (options != NULL) {
+        opts = *options;
+    }
+    if (opts.threads < 0 || opts.threads > 1024) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                             "threads is %d; use 0 for all cores or 1..1024", (int)opts.threads);
+    }
+    pydnet_model *m = calloc(1, sizeof *m);
+    if (m == NULL) {
+        return pyd_set_error(error, PYDNET_ERROR_OUT_OF_MEMORY, "out of memory");
+    }
+#ifdef _OPENMP
+    m->threads = opts.threads == 0 ? default_threads() : opts.threads;
+#else
+    m->threads = 1; /* built without OpenMP: one thread whatever was asked */
+#endif
+    m->kernels = pyd_select_kernels();
+    const pydnet_status status = pyd_parse_model(data, size, m, error);
+    if (status != PYDNET_OK) {
+        pydnet_free(m);
+        return status;
+    }
+    *model = m;
+    return set_ok(error);
+}
+
+pydnet_status pydnet_load_from_file(const char *path, const pydnet_options *options,
+                                    pydnet_model **model, pydnet_error *error) {
+    if (model == NULL) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT, "model must not be NULL");
+    }
+    *model = NULL;
+    if (path == NULL) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT, "path must not be NULL");
+    }
+    FILE *f = fopen(path, "rb");
+    if (f == NULL) {
+        return pyd_set_error(error, PYDNET_ERROR_IO, "cannot open '%s'", path);
+    }
+    long size = -1;
+    if (fseek(f, 0, SEEK_END) == 0) {
+        size = ftell(f);
+    }
+    if (size < 0 || size > MAX_FILE_SIZE || fseek(f, 0, SEEK_SET) != 0) {
+        fclose(f);
+        return pyd_set_error(error, PYDNET_ERROR_IO,
+                             "cannot read '%s': not a regular file, or larger than 1 GiB", path);
+    }
+    uint8_t *buffer = malloc(size > 0 ? (size_t)size : 1);
+    if (buffer == NULL) {
+        fclose(f);
+        return pyd_set_error(error, PYDNET_ERROR_OUT_OF_MEMORY,
+                             "out of memory reading %ld bytes", size);
+    }
+    const size_t got = fread(buffer, 1, (size_t)size, f);
+    const int failed = ferror(f);
+    fclose(f);
+    if (failed || got != (size_t)size) {
+        free(buffer);
+        return pyd_set_error(error, PYDNET_ERROR_IO, "cannot read '%s'", path);
+    }
+    const pydnet_status status = pydnet_load_from_memory(buffer, (size_t)size, options, model, error);
+    free(buffer);
+    return status;
+}
+
+void pydnet_free(pydnet_model *model) {
+    if (model != NULL) {
+        pyd_aligned_free(model->arena);
+        free(model);
+    }
+}
+
+pydnet_status pydnet_get_info(const pydnet_model *model, pydnet_info *info) {
+    if (model == NULL || info == NULL) {
+        return PYDNET_ERROR_INVALID_ARGUMENT;
+    }
+    *info = model->info;
+    return PYDNET_OK;
+}
+
+int32_t pydnet_get_threads(const pydnet_model *model) { return model != NULL ? model->threads : 0; }
+
+/* ---------------------------------------------------------------- workspaces */
+
+pydnet_status pydnet_workspace_create(const pydnet_model *model, pydnet_workspace **workspace,
+                                      pydnet_error *error) {
+    if (workspace == NULL) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT, "workspace must not be NULL");
+    }
+    *workspace = NULL;
+    if (model == NULL) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT, "model must not be NULL");
+    }
+    pydnet_workspace *ws = calloc(1, sizeof *ws);
+    if (ws == NULL) {
+        return pyd_set_error(error, PYDNET_ERROR_OUT_OF_MEMORY, "out of memory");
+    }
+    ws->model = model;
+    *workspace = ws;
+    return set_ok(error);
+}
+
+void pydnet_workspace_free(pydnet_workspace *workspace) {
+    if (workspace != NULL) {
+        pyd_aligned_free(workspace->buffer);
+        free(workspace);
+    }
+}
+
+/* ---------------------------------------------------------------- the forward pass */
+
+void pyd_conv3x3_geometry(int32_t in, int32_t stride, int32_t padding, int32_t *out,
+                          int32_t *pad_before) {
+    if (padding == PYDNET_PADDING_TF_SAME) {
+        /* TensorFlow 'SAME': out = ceil(in / s), the odd pad pixel after. */
+        *out = (in + stride - 1) / stride;
+        int32_t total = (*out - 1) * stride + 3 - in;
+        *pad_before = (total > 0 ? total : 0) / 2;
+    } else {
+        *out = (in + 2 - 3) / stride + 1;
+        *pad_before = 1;
+    }
+}
+
+/* Byte offsets of every buffer of one forward pass, inside one workspace block. */
+typedef struct plan {
+    size_t concat[PYDNET_MAX_LEVELS + 1];   /* features of level i and, beside them, the upsampled
+                                               decoder output of level i + 1 */
+    int32_t concat_stride[PYDNET_MAX_LEVELS + 1];
+    size_t temp[2];                         /* ping-pong buffers for the other layer outputs */
+    size_t scratch;                         /* im2col panels, one per thread */
+    size_t scratch_per_thread;              /* floats */
+    size_t head;                            /* the level's disparity before the resize */
+    size_t total;
+} plan;
+
+static size_t align_up(size_t n) { return (n + PYD_ALIGNMENT - 1) / PYD_ALIGNMENT * PYD_ALIGNMENT; }
+
+static size_t max_size(size_t a, size_t b) { return a > b ? a : b; }
+
+static void make_plan(const pydnet_model *m, int32_t height, int32_t width, int32_t level,
+                      plan *p) {
+    const pydnet_info *d = &m->info;
+    const int32_t levels = d->num_levels;
+    size_t temp_floats = 0, scratch = 0, at = 0;
+    memset(p, 0, sizeof *p);
+    for (int32_t i = 1; i <= levels; i++) {
+        const size_t pixels = (size_t)(height >> i) * (size_t)(width >> i);
+        const int32_t c = d->encoder_channels[i - 1];
+        /* Only a level whose decoder runs, below the top, receives upsampled channels. */
+        p->concat_stride[i] = c + (i >= level && i < levels ? d->upsampler_channels : 0);
+        p->concat[i] = at;
+        at += align_up(pixels * (size_t)p->concat_stride[i] * sizeof(float));
+        temp_floats = max_size(temp_floats, pixels * (size_t)c);
+        scratch = max_size(scratch, 9u * (size_t)(i == 1 ? 3 : d->encoder_channels[i - 2]));
+        scratch = max_size(scratch, 9u * (size_t)c);
+        if (i >= level) {
+            for (int j = 0; j < 4; j++) {
+                temp_floats = max_size(temp_floats, pixels * (size_t)d->decoder_channels[j]);
+                scratch = max_size(scratch, 9u * (size_t)m->decoder[i - 1][j].in_channels);
+            }
+        }
+    }
+    p->scratch_per_thread = scratch * PYD_IM2COL_PANEL_PIXELS;
+    for (int t = 0; t < 2; t++) {
+        p->temp[t] = at;
+        at += align_up(temp_floats * sizeof(float));
+    }
+    p->scratch = at;
+    at += align_up(p->scratch_per_thread * (size_t)m->threads * sizeof(float));
+    p->head = at;
+    at += align_up((size_t)(height >> level) * (size_t)(width >> level) * sizeof(float));
+    p->total = at;
+}
+
+typedef struct run_context {
+    const pydnet_model *model;
+    uint8_t *base;
+    const plan *plan;
+    pydnet_layer_hook hook;
+    void *user_data;
+} run_context;
+
+static float *buffer_at(const run_context *rc, size_t offset) {
+    return (float *)(void *)(rc->base + offset);
+}
+
+static void report(const run_context *rc, const char *name, int32_t height, int32_t width,
+                   int32_t channels, int32_t stride, const float *data) {
+    if (rc->hook != NULL) {
+        const pydnet_tensor_view view = {name, height, width, channels, stride, data};
+        rc->hook(rc->user_data, &view);
+    }
+}
+
+/* One 3x3 convolution layer of the model, reading `in` and writing channels [0, cout) of `out`. */
+static void run_conv(const run_context *rc, const pyd_conv_layer *layer, const float *in,
+                     int32_t in_h, int32_t in_w, int32_t in_stride, int32_t stride, float *out,
+                     int32_t out_stride, int32_t activation, const char *name) {
+    const pydnet_model *m = rc->model;
+    pyd_conv3x3_shape s;
+    s.in_height = in_h;
+    s.in_width = in_w;
+    s.in_channels = layer->in_channels;
+    s.in_stride = in_stride;
+    pyd_conv3x3_geometry(in_h, stride, m->info.padding, &s.out_height, &s.pad_top);
+    pyd_conv3x3_geometry(in_w, stride, m->info.padding, &s.out_width, &s.pad_left);
+    s.out_channels = layer->out_channels;
+    s.out_stride = out_stride;
+    s.stride = stride;
+    s.activation = activation;
+    s.alpha = m->info.leaky_alpha;
+    pyd_conv3x3_im2col_gemm(&s, in, layer->weights, layer->bias, out,
+                            buffer_at(rc, rc->plan->scratch), m->threads, m->kernels->gemm);
+    report(rc, name, s.out_height, s.out_width, s.out_channels, out_stride, out);
+}
+
+static void forward(const run_context *rc, const float *image, int32_t height, int32_t width,
+                    int32_t level) {
+    const pydnet_model *m = rc->model;
+    const pydnet_info *d = &m->info;
+    const plan *p = rc->plan;
+    const int32_t levels = d->num_levels;
+    float *temp0 = buffer_at(rc, p->temp[0]), *temp1 = buffer_at(rc, p->temp[1]);
+    char name[64];
+
+    /* Encoder: conv{i}a (stride 2) into a temporary, conv{i}b into the level's concat buffer. */
+    const float *in = image;
+    int32_t in_stride = 3;
+    for (int32_t i = 1; i <= levels; i++) {
+        const int32_t h = height >> i, w = width >> i;
+        float *features = buffer_at(rc, p->concat[i]);
+        snprintf(name, sizeof name, "pyramid.conv%da", (int)i);
+        run_conv(rc, &m->encoder[i - 1][0], in, h * 2, w * 2, in_stride, 2, temp0,
+                 d->encoder_channels[i - 1], PYD_ACTIVATION_LEAKY_RELU, name);
+        snprintf(name, sizeof name, "pyramid.conv%db", (int)i);
+        run_conv(rc, &m->encoder[i - 1][1], temp0, h, w, d->encoder_channels[i - 1], 1, features,
+                 p->concat_stride[i], PYD_ACTIVATION_LEAKY_RELU, name);
+        in = features;
+        in_stride = p->concat_stride[i];
+    }
+
+    /* Decoders from the top level down to `level`. Each reads its concat buffer, whose upsampled
+     * channels the level above wrote, and ends in temp1 (disp6, no activation). */
+    for (int32_t k = levels; k >= level; k--) {
+        const int32_t h = height >> k, w = width >> k;
+        const float *src = buffer_at(rc, p->concat[k]);
+        int32_t src_stride = p->concat_stride[k];
+        for (int j = 0; j < 4; j++) {
+            float *dst = (j % 2 == 0) ? temp0 : temp1;
+            snprintf(name, sizeof name, "L%d.estimator.disp%d", (int)k, j + 3);
+            run_conv(rc, &m->decoder[k - 1][j], src, h, w, src_stride, 1, dst,
+                     d->decoder_channels[j],
+                     j < 3 ? PYD_ACTIVATION_LEAKY_RELU : PYD_ACTIVATION_NONE, name);
+            src = dst;
+            src_stride = d->decoder_channels[j];
+        }
+        if (k > level) {
+            const int32_t below = k - 1;
+            float *up = buffer_at(rc, p->concat[below]) + d->encoder_channels[below - 1];
+            const pyd_deconv_layer *u = &m->upsampler[k - 1];
+            pyd_deconv2x2s2(h, w, u->in_channels, d->decoder_channels[3], temp1, u->weights, u->bias,
+                            u->out_channels, p->concat_stride[below], up,
+                            PYD_ACTIVATION_LEAKY_RELU, d->leaky_alpha, m->threads);
+            snprintf(name, sizeof name, "L%d.upsampler", (int)k);
+            report(rc, name, 2 * h, 2 * w, u->out_channels, p->concat_stride[below], up);
+        }
+    }
+}
+
+static pydnet_status check_infer_args(const pydnet_model *model, const pydnet_workspace *ws,
+                                      const float *image, int32_t height, int32_t width,
+                                      int32_t level, const float *disparity, int32_t out_height,
+                                      int32_t out_width, pydnet_error *error) {
+    if (model == NULL || ws == NULL || image == NULL || disparity == NULL) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                             "model, workspace, image and disparity must not be NULL");
+    }
+    if (ws->model != model) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                             "the workspace was created for another model");
+    }
+    const int32_t levels = model->info.num_levels;
+    if (level < 1 || level > levels) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                             "level %d is out of range; this model has levels 1..%d", (int)level,
+                             (int)levels);
+    }
+    const int32_t multiple = (int32_t)1 << levels;
+    if (height <= 0 || width <= 0 || height % multiple || width % multiple ||
+        height > MAX_IMAGE_SIDE || width > MAX_IMAGE_SIDE) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                             "input size %dx%d: height and width must be positive multiples of %d, "
+                             "at most %d; resize the image first",
+                             (int)height, (int)width, (int)multiple, MAX_IMAGE_SIDE);
+    }
+    if (out_height <= 0 || out_width <= 0 || out_height > 4 * MAX_IMAGE_SIDE ||
+        out_width > 4 * MAX_IMAGE_SIDE) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                             "output size %dx%d must be positive, at most %d", (int)out_height,
+                             (int)out_width, 4 * MAX_IMAGE_SIDE);
+    }
+    const size_t n = (size_t)height * (size_t)width * 3;
+    for (size_t i = 0; i < n; i++) {
+        if (!isfinite(image[i])) {
+            return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                                 "the image has a NaN or infinite value at pixel %zu", i / 3);
+        }
+    }
+    return PYDNET_OK;
+}
+
+pydnet_status pydnet_infer_with_hook(const pydnet_model *model, pydnet_workspace *workspace,
+                                     const float *image, int32_t height, int32_t width,
+                                     int32_t level, float *disparity, int32_t out_height,
+                                     int32_t out_width, pydnet_layer_hook hook, void *user_data,
+                                     pydnet_error *error) {
+    pydnet_status status = check_infer_args(model, workspace, image, height, width, level,
+                                            disparity, out_height, out_width, error);
+    if (status != PYDNET_OK) {
+        return status;
+    }
+    plan p;
+    make_plan(model, height, width, level, &p);
+    if (workspace->capacity < p.total) {
+        void *grown = pyd_aligned_alloc(p.total);
+        if (grown == NULL) {
+            return pyd_set_error(error, PYDNET_ERROR_OUT_OF_MEMORY,
+                                 "out of memory allocating a %zu-byte workspace", p.total);
+        }
+        pyd_aligned_free(workspace->buffer);
+        workspace->buffer = grown;
+        workspace->capacity = p.total;
+    }
+    const run_context rc = {model, workspace->buffer, &p, hook, user_data};
+    forward(&rc, image, height, width, level);
+
+    /* Head on channel 0 of the level's disp6 output (in temp1), then the resize to the output. */
+    const int32_t h = height >> level, w = width >> level;
+    float *head = buffer_at(&rc, p.head);
+    pyd_sigmoid_head(buffer_at(&rc, p.temp[1]), h, w, model->info.decoder_channels[3],
+                     model->info.output_scale, head, model->threads);
+    char name[32];
+    snprintf(name, sizeof name, "L%d.disparity", (int)level);
+    report(&rc, name, h, w, 1, 1, head);
+    pyd_resize_bilinear(head, h, w, 1, disparity, out_height, out_width, model->info.resize,
+                        model->threads);
+    return set_ok(error);
+}
+
+pydnet_status pydnet_infer(const pydnet_model *model, pydnet_workspace *workspace,
+                           const float *image, int32_t height, int32_t width, int32_t level,
+                           float *disparity, int32_t out_height, int32_t out_width,
+                           pydnet_error *error) {
+    return pydnet_infer_with_hook(model, workspace, image, height, width, level, disparity,
+                                  out_height, out_width, NULL, NULL, error);
+}
+
+pydnet_status pydnet_resize_image(const float *src, int32_t src_height, int32_t src_width,
+                                  int32_t channels, float *dst, int32_t dst_height,
+                                  int32_t dst_width, int32_t mode, int32_t threads,
+                                  pydnet_error *error) {
+    if (src == NULL || dst == NULL) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT, "src and dst must not be NULL");
+    }
+    if (src_height <= 0 || src_width <= 0 || dst_height <= 0 || dst_width <= 0 || channels <= 0 ||
+        channels > 4096) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                             "sizes must be positive (src %dx%d, dst %dx%d, %d channels)",
+                             (int)src_height, (int)src_width, (int)dst_height, (int)dst_width,
+                             (int)channels);
+    }
+    if (mode != PYDNET_RESIZE_HALF_PIXEL && mode != PYDNET_RESIZE_TF_LEGACY) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                             "resize mode %d; use 0 (half_pixel) or 1 (tf_legacy)", (int)mode);
+    }
+    if (threads < 0 || threads > 1024) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                             "threads is %d; use 0 for all cores or 1..1024", (int)threads);
+    }
+    pyd_resize_bilinear(src, src_height, src_width, channels, dst, dst_height, dst_width, mode,
+                        threads == 0 ? default_threads() : threads);
+    return set_ok(error);
+}

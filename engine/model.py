@@ -1,0 +1,334 @@
+"""Model loading and inference: the Python face of the C library.
+
+The binding is thin: arguments are checked here, the work (resizing, the network, the head) is
+done in C with the GIL released (cffi releases it around every call).
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import warnings
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+
+from ._pydnet import ffi, lib
+from .errors import InvalidInputError, UntrainedModelWarning, error_for_status
+
+PADDINGS = ("torch", "tf_same")
+RESIZES = ("half_pixel", "tf_legacy")
+MAX_SIDE = 16384
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """The architecture descriptor of a loaded model (docs/weights-format.md)."""
+
+    format_version: int
+    num_levels: int
+    encoder_channels: tuple[int, ...]
+    decoder_channels: tuple[int, ...]
+    upsampler_channels: int
+    padding: str
+    resize: str
+    leaky_alpha: float
+    output_scale: float
+    input_size: tuple[int, int]
+    untrained: bool
+    tensor_count: int
+    parameter_count: int
+
+    @property
+    def size_multiple(self) -> int:
+        """Network input sizes must be multiples of this (2 ** num_levels)."""
+        return 1 << self.num_levels
+
+
+def _raise_for(status: int, error: Any) -> None:
+    if status != lib.PYDNET_OK:
+        name = ffi.string(lib.pydnet_status_string(status)).decode()
+        message = ffi.string(error.message).decode(errors="replace")
+        raise error_for_status(name, message)
+
+
+def _check_threads(threads: Any) -> int:
+    """0 (all cores) for None, else a positive int."""
+    if threads is None:
+        return 0
+    if isinstance(threads, bool) or not isinstance(threads, (int, np.integer)) or threads < 1:
+        raise InvalidInputError(f"threads must be a positive integer or None, got {threads!r}")
+    if threads > 1024:
+        raise InvalidInputError(f"threads must be at most 1024, got {threads}")
+    return int(threads)
+
+
+def _as_rgb_float(img: Any, channels: str) -> np.ndarray:
+    """img as a C-contiguous float32 HxWx3 RGB array in [0, 1], refusing anything doubtful."""
+    if channels not in ("rgb", "bgr"):
+        raise InvalidInputError(f"channels must be 'rgb' or 'bgr', got {channels!r}")
+    if not isinstance(img, np.ndarray):
+        raise InvalidInputError(
+            f"img must be a numpy array (HxWx3), got {type(img).__name__}; use np.asarray first"
+        )
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise InvalidInputError(
+            f"img must have shape (height, width, 3), got {img.shape}; "
+            "convert grayscale or RGBA images to RGB first"
+        )
+    if img.shape[0] == 0 or img.shape[1] == 0:
+        raise InvalidInputError(f"img is empty: shape {img.shape}")
+    if img.shape[0] > MAX_SIDE or img.shape[1] > MAX_SIDE:
+        raise InvalidInputError(f"img is {img.shape[0]}x{img.shape[1]}; at most {MAX_SIDE} a side")
+    if img.dtype == np.uint8:
+        x = img.astype(np.float32) * np.float32(1.0 / 255.0)
+    elif img.dtype in (np.float16, np.float32, np.float64):
+        if not np.isfinite(img).all():
+            raise InvalidInputError("img has NaN or infinite values")
+        lo, hi = float(img.min()), float(img.max())
+        if lo < 0.0 or hi > 1.0:
+            raise InvalidInputError(
+                f"float images must lie in [0, 1], got values in [{lo:g}, {hi:g}]; "
+                "divide 0..255 data by 255 or pass it as uint8"
+            )
+        x = img.astype(np.float32)
+    else:
+        raise InvalidInputError(
+            f"img dtype must be uint8 (0..255) or float16/32/64 (0..1), got {img.dtype}"
+        )
+    if channels == "bgr":
+        x = x[:, :, ::-1]
+    return np.ascontiguousarray(x, dtype=np.float32)
+
+
+def _check_level(level: Any, num_levels: int) -> int:
+    if isinstance(level, bool) or not isinstance(level, (int, np.integer)):
+        raise InvalidInputError(f"level must be an integer 1..{num_levels}, got {level!r}")
+    if not 1 <= level <= num_levels:
+        raise InvalidInputError(f"level {level} is out of range; this model has 1..{num_levels}")
+    return int(level)
+
+
+class Model:
+    """A loaded PyD-Net. Thread-safe: concurrent infer() calls each get their own workspace."""
+
+    def __init__(self, handle: Any, threads: int, source: str) -> None:
+        # Use load() or load_bytes(); this takes ownership of a pydnet_model*.
+        self._handle = ffi.gc(handle, lib.pydnet_free)
+        self._source = source
+        self._lock = threading.Lock()
+        self._free_workspaces: list[Any] = []
+        info = ffi.new("pydnet_info *")
+        lib.pydnet_get_info(self._handle, info)
+        self.info = ModelInfo(
+            format_version=info.format_version,
+            num_levels=info.num_levels,
+            encoder_channels=tuple(info.encoder_channels[i] for i in range(info.num_levels)),
+            decoder_channels=tuple(info.decoder_channels),
+            upsampler_channels=info.upsampler_channels,
+            padding=PADDINGS[info.padding],
+            resize=RESIZES[info.resize],
+            leaky_alpha=float(info.leaky_alpha),
+            output_scale=float(info.output_scale),
+            input_size=(info.input_height, info.input_width),
+            untrained=bool(info.flags & lib.PYDNET_FLAG_UNTRAINED),
+            tensor_count=info.tensor_count,
+            parameter_count=info.parameter_count,
+        )
+        self.threads = int(lib.pydnet_get_threads(self._handle))
+
+    def __repr__(self) -> str:
+        i = self.info
+        return (
+            f"<pydnet_engine.Model {self._source!r}: {i.num_levels} levels, "
+            f"{i.parameter_count} parameters, padding={i.padding}, resize={i.resize}, "
+            f"input {i.input_size[0]}x{i.input_size[1]}, threads={self.threads}"
+            f"{', UNTRAINED' if i.untrained else ''}>"
+        )
+
+    # -- workspaces: one per concurrent call, kept for reuse so the steady state allocates nothing
+    def _acquire(self) -> Any:
+        with self._lock:
+            if self._free_workspaces:
+                return self._free_workspaces.pop()
+        out = ffi.new("pydnet_workspace **")
+        error = ffi.new("pydnet_error *")
+        _raise_for(lib.pydnet_workspace_create(self._handle, out, error), error)
+        return ffi.gc(out[0], lib.pydnet_workspace_free)
+
+    def _release(self, workspace: Any) -> None:
+        with self._lock:
+            self._free_workspaces.append(workspace)
+
+    def network_size(self, size: Any = None) -> tuple[int, int]:
+        """The network input size for `size` (None: the model's nominal size), validated."""
+        if size is None:
+            return self.info.input_size
+        m = self.info.size_multiple
+        if (
+            not isinstance(size, (tuple, list))
+            or len(size) != 2
+            or not all(isinstance(s, (int, np.integer)) and not isinstance(s, bool) for s in size)
+        ):
+            raise InvalidInputError(f"size must be a (height, width) pair of integers, got {size!r}")
+        h, w = int(size[0]), int(size[1])
+        if h <= 0 or w <= 0 or h % m or w % m or h > MAX_SIDE or w > MAX_SIDE:
+            raise InvalidInputError(
+                f"size {h}x{w}: height and width must be positive multiples of {m}, "
+                f"at most {MAX_SIDE}"
+            )
+        return h, w
+
+    def prepare(self, img: Any, *, size: Any = None, channels: str = "rgb") -> np.ndarray:
+        """The network input for img: float32 RGB in [0, 1] at the network size, resized with the
+        model's resize convention (an image already at that size is used as is)."""
+        x = _as_rgb_float(img, channels)
+        h, w = self.network_size(size)
+        if x.shape[:2] == (h, w):
+            return x
+        out = np.empty((h, w, 3), dtype=np.float32)
+        error = ffi.new("pydnet_error *")
+        status = lib.pydnet_resize_image(
+            ffi.from_buffer("float[]", x),
+            x.shape[0],
+            x.shape[1],
+            3,
+            ffi.from_buffer("float[]", out, require_writable=True),
+            h,
+            w,
+            RESIZES.index(self.info.resize),
+            self.threads,
+            error,
+        )
+        _raise_for(status, error)
+        return out
+
+    def infer(
+        self,
+        img: Any,
+        level: int = 1,
+        *,
+        size: Any = None,
+        channels: str = "rgb",
+    ) -> np.ndarray:
+        """The disparity of img (HxWx3, uint8 0..255 or float 0..1) at `level`, as a float32
+        HxW array at the image's own size. See pydnet_engine.infer."""
+        level = _check_level(level, self.info.num_levels)
+        x = self.prepare(img, size=size, channels=channels)
+        return self._run(x, level, (img.shape[0], img.shape[1]))
+
+    def run_network(
+        self, x: np.ndarray, level: int = 1, out_size: tuple[int, int] | None = None
+    ) -> np.ndarray:
+        """The network alone on an already prepared input (float32 HxWx3 at a valid network
+        size); the disparity is resized to out_size (default: the input size)."""
+        level = _check_level(level, self.info.num_levels)
+        x = self._check_network_input(x)
+        return self._run(x, level, out_size or (x.shape[0], x.shape[1]))
+
+    def layers(self, x: np.ndarray, level: int = 1) -> dict[str, np.ndarray]:
+        """Every layer's output (HxWxC float32 copies) on a prepared input, in execution order,
+        named as in the checkpoint ('pyramid.conv1a', 'L6.estimator.disp3', 'L6.upsampler',
+        'L1.disparity'). For checking against a reference."""
+        level = _check_level(level, self.info.num_levels)
+        x = self._check_network_input(x)
+        collected: dict[str, np.ndarray] = {}
+        self._run(x, level, (x.shape[0], x.shape[1]), collected.__setitem__)
+        return collected
+
+    def _check_network_input(self, x: Any) -> np.ndarray:
+        if not isinstance(x, np.ndarray) or x.dtype != np.float32 or x.ndim != 3 or x.shape[2] != 3:
+            raise InvalidInputError("the network input must be a float32 HxWx3 array")
+        self.network_size(x.shape[:2])
+        if not np.isfinite(x).all():
+            raise InvalidInputError("the network input has NaN or infinite values")
+        return np.ascontiguousarray(x)
+
+    def _run(
+        self,
+        x: np.ndarray,
+        level: int,
+        out_size: tuple[int, int],
+        sink: Callable[[str, np.ndarray], None] | None = None,
+    ) -> np.ndarray:
+        oh, ow = int(out_size[0]), int(out_size[1])
+        out = np.empty((oh, ow), dtype=np.float32)
+        error = ffi.new("pydnet_error *")
+        workspace = self._acquire()
+        try:
+            args = (
+                self._handle,
+                workspace,
+                ffi.from_buffer("float[]", x),
+                x.shape[0],
+                x.shape[1],
+                level,
+                ffi.from_buffer("float[]", out, require_writable=True),
+                oh,
+                ow,
+            )
+            if sink is None:
+                status = lib.pydnet_infer(*args, error)
+            else:
+                handle = ffi.new_handle(sink)
+                status = lib.pydnet_infer_with_hook(*args, lib._pydnet_layer_hook, handle, error)
+        finally:
+            self._release(workspace)
+        _raise_for(status, error)
+        return out
+
+
+@ffi.def_extern()
+def _pydnet_layer_hook(user_data: Any, view: Any) -> None:
+    sink = ffi.from_handle(user_data)
+    h, w, c, stride = view.height, view.width, view.channels, view.pixel_stride
+    count = (h * w - 1) * stride + c
+    flat = np.frombuffer(ffi.buffer(view.data, count * 4), dtype=np.float32)
+    strided = np.lib.stride_tricks.as_strided(
+        flat, shape=(h, w, c), strides=(w * stride * 4, stride * 4, 4), writeable=False
+    )
+    sink(ffi.string(view.name).decode(), strided.copy())
+
+
+def _finish_load(status: int, out: Any, error: Any, threads: int, source: str) -> Model:
+    _raise_for(status, error)
+    model = Model(out[0], threads, source)
+    if model.info.untrained:
+        warnings.warn(
+            f"{source} is an UNTRAINED model (random weights): its depth maps are meaningless. "
+            "Convert a trained checkpoint with tools/convert.py and pass it as weights= or set "
+            "$PYDNET_WEIGHTS.",
+            UntrainedModelWarning,
+            stacklevel=3,
+        )
+    return model
+
+
+def _options(threads: Any) -> Any:
+    options = ffi.new("pydnet_options *")
+    lib.pydnet_options_init(options)
+    options.threads = _check_threads(threads)
+    return options
+
+
+def load(path: str | os.PathLike[str], threads: int | None = None) -> Model:
+    """Loads a weights.bin file (see tools/convert.py). threads: None for all cores."""
+    if not isinstance(path, (str, os.PathLike)):
+        raise InvalidInputError(f"path must be a str or os.PathLike, got {type(path).__name__}")
+    options = _options(threads)
+    out = ffi.new("pydnet_model **")
+    error = ffi.new("pydnet_error *")
+    status = lib.pydnet_load_from_file(os.fsencode(path), options, out, error)
+    return _finish_load(status, out, error, options.threads, os.fspath(path))
+
+
+def load_bytes(data: bytes, threads: int | None = None, source: str = "<memory>") -> Model:
+    """Loads a weights.bin image held in memory."""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise InvalidInputError(f"data must be bytes, got {type(data).__name__}")
+    options = _options(threads)
+    out = ffi.new("pydnet_model **")
+    error = ffi.new("pydnet_error *")
+    status = lib.pydnet_load_from_memory(ffi.from_buffer(data), len(data), options, out, error)
+    return _finish_load(status, out, error, options.threads, source)
