@@ -6,8 +6,8 @@ from __future__ import annotations
 class PyDNetError(Exception):
     """Base class of every error this package raises.
 
-    `status` is the C library's status name (for example "PYDNET_ERROR_CHECKSUM") when the error came
-    from the library, else None.
+    `status` is the C library's status name (for example "PYDNET_ERROR_CHECKSUM") when the error
+    came from the library, else None.
     """
 
     def __init__(self, message: str, status: str | None = None) -> None:

@@ -171,7 +171,9 @@ class Model:
             or len(size) != 2
             or not all(isinstance(s, (int, np.integer)) and not isinstance(s, bool) for s in size)
         ):
-            raise InvalidInputError(f"size must be a (height, width) pair of integers, got {size!r}")
+            raise InvalidInputError(
+                f"size must be a (height, width) pair of integers, got {size!r}"
+            )
         h, w = int(size[0]), int(size[1])
         if h <= 0 or w <= 0 or h % m or w % m or h > MAX_SIDE or w > MAX_SIDE:
             raise InvalidInputError(

@@ -207,7 +207,7 @@ static pydnet_status parse_descriptor(const uint8_t *h, pydnet_info *d, pydnet_e
         return pyd_set_error(error, PYDNET_ERROR_BAD_DESCRIPTOR,
                              "leaky_alpha is %g; it must be between 0 and 1", (double)d->leaky_alpha);
     }
-    if (!(d->output_scale > 0.0f && d->output_scale <= 1e6f)) {
+    if (!(d->output_scale > 0.0f && isfinite(d->output_scale))) {
         return pyd_set_error(error, PYDNET_ERROR_BAD_DESCRIPTOR,
                              "output_scale is %g; it must be positive and finite",
                              (double)d->output_scale);
@@ -397,6 +397,10 @@ pydnet_status pyd_parse_model(const uint8_t *data, size_t size, pydnet_model *m,
                              "format version %u; this build reads version %d", (unsigned)version,
                              PYDNET_FORMAT_VERSION);
     }
+    if (read_u32(data + 12) != HEADER_SIZE || read_u32(data + 28) != 0) {
+        return pyd_set_error(error, PYDNET_ERROR_BAD_DESCRIPTOR,
+                             "header_size must be %u and the reserved word 0", HEADER_SIZE);
+    }
     const uint64_t file_size = read_u64(data + 16);
     if (file_size > (uint64_t)size) {
         return pyd_set_error(error, PYDNET_ERROR_TRUNCATED,
@@ -414,10 +418,6 @@ pydnet_status pyd_parse_model(const uint8_t *data, size_t size, pydnet_model *m,
                              "checksum mismatch (stored 0x%08x, computed 0x%08x): the file is "
                              "corrupt",
                              (unsigned)stored_crc, (unsigned)crc);
-    }
-    if (read_u32(data + 12) != HEADER_SIZE || read_u32(data + 28) != 0) {
-        return pyd_set_error(error, PYDNET_ERROR_BAD_DESCRIPTOR,
-                             "header_size must be %u and the reserved word 0", HEADER_SIZE);
     }
     pydnet_status status = parse_descriptor(data, &m->info, error);
     if (status != PYDNET_OK) {

@@ -1,0 +1,65 @@
+"""Shared fixtures: models made from a fixed seed, written as weights.bin files, and photographs."""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+
+from pydnet_engine.weights import Descriptor, encode_weights, random_state
+
+# The two conventions a checkpoint comes with: trained in PyTorch, or converted from TensorFlow.
+CONVENTIONS = [("torch", "half_pixel"), ("tf_same", "tf_legacy")]
+
+
+@functools.cache
+def model_bytes(padding: str = "torch", resize: str = "half_pixel", seed: int = 7) -> bytes:
+    desc = Descriptor(padding=padding, resize=resize)
+    return encode_weights(random_state(desc, seed=seed), desc)
+
+
+@pytest.fixture(scope="session")
+def weights_file(tmp_path_factory: pytest.TempPathFactory):
+    """weights_file(padding, resize) -> path of a weights.bin for that convention."""
+    root = tmp_path_factory.mktemp("weights")
+
+    def make(padding: str = "torch", resize: str = "half_pixel") -> str:
+        path = root / f"{padding}-{resize}.bin"
+        if not path.exists():
+            path.write_bytes(model_bytes(padding, resize))
+        return str(path)
+
+    return make
+
+
+@functools.cache
+def photograph(name: str) -> np.ndarray:
+    """A real photograph from scikit-image, HxWx3 uint8 RGB."""
+    data = pytest.importorskip("skimage.data")
+    if name == "motorcycle_left":
+        image = data.stereo_motorcycle()[0]
+    else:
+        image = getattr(data, name)()
+    assert image.dtype == np.uint8 and image.ndim == 3 and image.shape[2] == 3
+    return image
+
+
+def random_input(height: int, width: int, seed: int = 0) -> np.ndarray:
+    """A smooth random RGB image in [0, 1] (float32): low-frequency noise, so that deep layers see
+    spatial structure rather than averaged-out white noise."""
+    rng = np.random.default_rng(seed)
+    coarse = rng.random((height // 16 + 2, width // 16 + 2, 3))
+    ys = np.linspace(0, coarse.shape[0] - 1.001, height)
+    xs = np.linspace(0, coarse.shape[1] - 1.001, width)
+    y0, x0 = ys.astype(int), xs.astype(int)
+    fy, fx = (ys - y0)[:, None, None], (xs - x0)[None, :, None]
+    c = coarse
+    smooth = (
+        c[y0][:, x0] * (1 - fy) * (1 - fx)
+        + c[y0 + 1][:, x0] * fy * (1 - fx)
+        + c[y0][:, x0 + 1] * (1 - fy) * fx
+        + c[y0 + 1][:, x0 + 1] * fy * fx
+    )
+    noise = rng.random((height, width, 3)) * 0.2
+    return np.clip(smooth * 0.8 + noise, 0.0, 1.0).astype(np.float32)

@@ -1,0 +1,188 @@
+"""The Python API: what infer() accepts, what it refuses, and where its weights come from."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+import pydnet_engine
+from conftest import model_bytes, photograph, random_input
+from pydnet_engine import InvalidInputError, PyDNetError, UntrainedModelWarning, WeightsError
+
+
+@pytest.fixture(scope="module")
+def model():
+    return pydnet_engine.load_bytes(model_bytes(), threads=2)
+
+
+def test_uint8_float_and_bgr_agree(model):
+    img = photograph("coffee")
+    a = model.infer(img, 3)
+    b = model.infer(img.astype(np.float64) / 255.0, 3)
+    c = model.infer(np.ascontiguousarray(img[:, :, ::-1]), 3, channels="bgr")
+    np.testing.assert_allclose(a, b, atol=1e-6)
+    np.testing.assert_array_equal(a, c)
+    assert a.shape == img.shape[:2] and a.dtype == np.float32
+
+
+def test_image_at_network_size_is_used_as_is(model):
+    x = random_input(256, 512)
+    np.testing.assert_array_equal(model.infer(x, 2), model.run_network(x, 2))
+
+
+def test_size_argument(model):
+    img = photograph("astronaut")
+    x = model.prepare(img, size=(128, 128))
+    assert x.shape == (128, 128, 3)
+    np.testing.assert_array_equal(
+        model.infer(img, 2, size=(128, 128)), model.run_network(x, 2, out_size=img.shape[:2])
+    )
+
+
+def test_strided_and_non_contiguous_inputs(model):
+    img = photograph("coffee")
+    view = img[::2, ::2]  # not contiguous
+    np.testing.assert_array_equal(model.infer(view, 4), model.infer(view.copy(), 4))
+
+
+def test_input_is_not_modified(model):
+    img = photograph("coffee").copy()
+    before = img.copy()
+    model.infer(img, 4, channels="bgr")
+    np.testing.assert_array_equal(img, before)
+
+
+BAD_IMAGES = {
+    "list": [[[0, 0, 0]]],
+    "2-d": np.zeros((64, 64), np.uint8),
+    "4 channels": np.zeros((64, 64, 4), np.uint8),
+    "channels first": np.zeros((3, 64, 64), np.uint8),
+    "4-d": np.zeros((1, 64, 64, 3), np.uint8),
+    "empty": np.zeros((0, 64, 3), np.uint8),
+    "int16": np.zeros((64, 64, 3), np.int16),
+    "bool": np.zeros((64, 64, 3), bool),
+    "complex": np.zeros((64, 64, 3), np.complex64),
+    "NaN": np.full((64, 64, 3), np.nan, np.float32),
+    "inf": np.full((64, 64, 3), np.inf, np.float64),
+    "0..255 floats": np.full((64, 64, 3), 200.0, np.float32),
+    "negative": np.full((64, 64, 3), -0.5, np.float32),
+}
+
+
+@pytest.mark.parametrize("name", list(BAD_IMAGES))
+def test_bad_images_are_refused(model, name):
+    with pytest.raises(InvalidInputError) as info:
+        model.infer(BAD_IMAGES[name])
+    assert isinstance(info.value, ValueError) and str(info.value)
+
+
+@pytest.mark.parametrize("level", [0, 7, -1, 1.0, True, "1", None])
+def test_bad_levels_are_refused(model, level):
+    with pytest.raises(InvalidInputError, match="level"):
+        model.infer(np.zeros((64, 64, 3), np.uint8), level)
+
+
+@pytest.mark.parametrize("size", [(100, 512), (256, 0), (-64, 64), (64,), "256x512", (64.0, 64)])
+def test_bad_sizes_are_refused(model, size):
+    with pytest.raises(InvalidInputError, match="size"):
+        model.infer(np.zeros((64, 64, 3), np.uint8), size=size)
+
+
+@pytest.mark.parametrize("threads", [0, -1, 1.5, True, "2", 100000])
+def test_bad_threads_are_refused(threads):
+    with pytest.raises(InvalidInputError, match="threads"):
+        pydnet_engine.load_bytes(model_bytes(), threads=threads)
+
+
+def test_bad_channels_are_refused(model):
+    with pytest.raises(InvalidInputError, match="channels"):
+        model.infer(np.zeros((64, 64, 3), np.uint8), channels="rgba")
+
+
+def test_run_network_refuses_bad_input(model):
+    with pytest.raises(InvalidInputError):
+        model.run_network(np.zeros((100, 64, 3), np.float32))
+    with pytest.raises(InvalidInputError):
+        model.run_network(np.zeros((64, 64, 3), np.float64))
+    x = np.zeros((64, 64, 3), np.float32)
+    x[3, 4, 1] = np.nan
+    with pytest.raises(InvalidInputError):
+        model.run_network(x)
+
+
+def test_c_library_refuses_nan_itself(model):
+    """The C API checks its input too (for callers that do not go through Python)."""
+    from pydnet_engine._pydnet import ffi, lib
+
+    x = np.zeros((64, 64, 3), np.float32)
+    x[10, 10, 2] = np.nan
+    out = np.empty((64, 64), np.float32)
+    ws = ffi.new("pydnet_workspace **")
+    err = ffi.new("pydnet_error *")
+    assert lib.pydnet_workspace_create(model._handle, ws, err) == lib.PYDNET_OK
+    try:
+        status = lib.pydnet_infer(
+            model._handle, ws[0], ffi.from_buffer("float[]", x), 64, 64, 1,
+            ffi.from_buffer("float[]", out, require_writable=True), 64, 64, err,
+        )  # fmt: skip
+        assert status == lib.PYDNET_ERROR_INVALID_ARGUMENT
+        assert b"NaN" in ffi.string(err.message)
+        # a workspace of another model is refused
+        other = pydnet_engine.load_bytes(model_bytes(seed=3))
+        status = lib.pydnet_infer(
+            other._handle, ws[0], ffi.from_buffer("float[]", np.zeros_like(x)), 64, 64, 1,
+            ffi.from_buffer("float[]", out, require_writable=True), 64, 64, err,
+        )  # fmt: skip
+        assert status == lib.PYDNET_ERROR_INVALID_ARGUMENT
+    finally:
+        lib.pydnet_workspace_free(ws[0])
+
+
+def test_weights_argument_and_environment(tmp_path, monkeypatch):
+    path = tmp_path / "w.bin"
+    path.write_bytes(model_bytes(seed=5))
+    img = photograph("coffee")
+    explicit = pydnet_engine.infer(img, 4, weights=path)
+    np.testing.assert_array_equal(pydnet_engine.infer(img, 4, weights=str(path)), explicit)
+    monkeypatch.setenv("PYDNET_WEIGHTS", str(path))
+    np.testing.assert_array_equal(pydnet_engine.infer(img, 4), explicit)
+    monkeypatch.setenv("PYDNET_WEIGHTS", str(tmp_path / "missing.bin"))
+    with pytest.raises(pydnet_engine.WeightsIOError):
+        pydnet_engine.infer(img, 4)
+
+
+def test_bad_weights_argument(tmp_path):
+    bad = tmp_path / "bad.bin"
+    bad.write_bytes(b"not a weights file" * 10)
+    img = np.zeros((64, 64, 3), np.uint8)
+    with pytest.raises(WeightsError) as info:
+        pydnet_engine.infer(img, weights=bad)
+    assert info.value.status == "PYDNET_ERROR_BAD_MAGIC" and "convert" in str(info.value)
+    with pytest.raises(pydnet_engine.WeightsIOError):
+        pydnet_engine.infer(img, weights=tmp_path / "nope.bin")
+    with pytest.raises(InvalidInputError):
+        pydnet_engine.infer(img, weights=42)
+    assert issubclass(WeightsError, PyDNetError)
+
+
+def test_bundled_model_warns_that_it_is_untrained(monkeypatch):
+    monkeypatch.delenv("PYDNET_WEIGHTS", raising=False)
+    with pytest.warns(UntrainedModelWarning, match="UNTRAINED"):
+        model = pydnet_engine.load_bundled()
+    assert model.info.untrained and model.info.parameter_count == 1971624
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UntrainedModelWarning)
+        d = pydnet_engine.infer(photograph("astronaut"), level=2)
+    assert d.shape == (512, 512) and np.isfinite(d).all()
+
+
+def test_info(model):
+    i = model.info
+    assert (i.num_levels, i.encoder_channels) == (6, (16, 32, 64, 96, 128, 192))
+    assert (i.decoder_channels, i.upsampler_channels) == ((96, 64, 32, 8), 8)
+    assert (i.padding, i.resize, i.input_size) == ("torch", "half_pixel", (256, 512))
+    assert i.tensor_count == 82 and not i.untrained
+    assert i.leaky_alpha == pytest.approx(0.2) and i.output_scale == pytest.approx(0.3)
+    assert "1971624 parameters" in repr(model)

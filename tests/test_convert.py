@@ -1,0 +1,261 @@
+"""pydnet_engine.convert and tools/convert.py: PyTorch checkpoint to weights.bin."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+import pydnet_engine  # noqa: E402
+from pydnet_engine.convert import (  # noqa: E402
+    CheckpointError,
+    load_checkpoint,
+    state_dict_to_tensors,
+)
+from pydnet_engine.torch_reference import PyDNet  # noqa: E402
+from pydnet_engine.weights import (  # noqa: E402
+    Descriptor,
+    decode_weights,
+    encode_weights,
+    expected_shapes,
+    parameter_count,
+)
+
+TOOL = Path(__file__).resolve().parents[1] / "tools" / "convert.py"
+
+
+@pytest.fixture
+def state_dict() -> OrderedDict:
+    torch.manual_seed(0)
+    return PyDNet().state_dict()
+
+
+def _assert_same(tensors: dict[str, np.ndarray], sd: dict) -> None:
+    assert list(tensors) == list(expected_shapes(Descriptor()))
+    for name, value in sd.items():
+        assert tensors[name].dtype == np.float32
+        assert np.array_equal(tensors[name], value.numpy()), name
+
+
+def test_round_trip_exact(state_dict: OrderedDict) -> None:
+    tensors = state_dict_to_tensors(state_dict)
+    _assert_same(tensors, state_dict)
+    desc = Descriptor(padding="tf_same", resize="tf_legacy")
+    decoded_desc, decoded = decode_weights(encode_weights(tensors, desc))
+    assert decoded_desc == desc
+    _assert_same(decoded, state_dict)
+
+
+@pytest.mark.parametrize("wrap", ["state_dict", "model"])
+@pytest.mark.parametrize("prefix", ["", "module."])
+def test_wrapped_and_prefixed(state_dict: OrderedDict, wrap: str, prefix: str) -> None:
+    inner = {prefix + k: v for k, v in state_dict.items()}
+    checkpoint = {"epoch": 12, "optimizer": {"lr": 1e-4}, wrap: inner}
+    _assert_same(state_dict_to_tensors(checkpoint), state_dict)
+    _assert_same(state_dict_to_tensors(inner), state_dict)
+
+
+def test_other_float_dtypes_accepted(state_dict: OrderedDict) -> None:
+    sd = {k: v.double() for k, v in state_dict.items()}
+    sd["pyramid.conv1a.bias"] = state_dict["pyramid.conv1a.bias"].half()
+    sd["L1.estimator.disp6.weight"].requires_grad_(True)
+    tensors = state_dict_to_tensors(sd)
+    assert np.array_equal(
+        tensors["pyramid.conv1a.bias"], state_dict["pyramid.conv1a.bias"].half().float().numpy()
+    )
+    assert np.array_equal(tensors["pyramid.conv2a.weight"], state_dict["pyramid.conv2a.weight"])
+
+
+def _refused(obj: object, *fragments: str) -> str:
+    with pytest.raises(CheckpointError) as info:
+        state_dict_to_tensors(obj)
+    text = str(info.value)
+    for fragment in fragments:
+        assert fragment in text, f"{fragment!r} not in:\n{text}"
+    assert isinstance(info.value, ValueError)
+    return text
+
+
+def test_missing_key(state_dict: OrderedDict) -> None:
+    del state_dict["L4.estimator.disp5.bias"]
+    _refused(state_dict, "missing tensors (1): L4.estimator.disp5.bias")
+
+
+def test_unexpected_key(state_dict: OrderedDict) -> None:
+    state_dict["L1.upsampler.weight"] = torch.zeros(8, 8, 2, 2)
+    _refused(state_dict, "unexpected tensors (1): L1.upsampler.weight")
+
+
+def test_partial_prefix_is_not_removed(state_dict: OrderedDict) -> None:
+    sd = {("module." + k if k.startswith("L1.") else k): v for k, v in state_dict.items()}
+    _refused(
+        sd, "missing tensors (8): L1.estimator.disp3.weight", "module.L1.estimator.disp3.weight"
+    )
+
+
+def test_shape_mismatch(state_dict: OrderedDict) -> None:
+    state_dict["pyramid.conv2b.weight"] = torch.zeros(32, 32, 5, 5)
+    state_dict["L3.upsampler.bias"] = torch.zeros(4)
+    _refused(
+        state_dict,
+        "pyramid.conv2b.weight: got (32, 32, 5, 5) expected (32, 32, 3, 3)",
+        "L3.upsampler.bias: got (4) expected (8)",
+    )
+
+
+def test_non_tensor_values(state_dict: OrderedDict) -> None:
+    state_dict["pyramid.conv1a.bias"] = [0.0] * 16
+    state_dict["pyramid.conv1b.bias"] = np.zeros(16, np.float32)
+    state_dict["pyramid.conv2a.bias"] = torch.zeros(32, dtype=torch.int64)
+    text = _refused(
+        state_dict,
+        "pyramid.conv1a.bias: expected a tensor, got list",
+        "pyramid.conv1b.bias: expected a tensor, got ndarray",
+        "pyramid.conv2a.bias: expected a floating-point tensor, got torch.int64",
+    )
+    assert "missing" not in text
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_non_finite(state_dict: OrderedDict, bad: float) -> None:
+    state_dict["L2.estimator.disp4.weight"][3, 1, 1, 1] = bad
+    _refused(state_dict, "L2.estimator.disp4.weight: 1 NaN or infinite")
+
+
+def test_float64_overflow_is_non_finite(state_dict: OrderedDict) -> None:
+    sd = {k: v.double() for k, v in state_dict.items()}
+    sd["L2.upsampler.bias"][0] = 1e300
+    _refused(sd, "L2.upsampler.bias: 1 NaN or infinite")
+
+
+def test_not_a_state_dict() -> None:
+    _refused(PyDNet(), "the checkpoint is a PyDNet", "model.state_dict()")
+    _refused([1, 2], "the checkpoint is a list")
+    _refused({1: torch.zeros(1)}, "keys that are not strings")
+    _refused(
+        {"state_dict": {"a": torch.zeros(1)}},
+        "checkpoint['state_dict']",
+        "unexpected tensors (1): a",
+    )
+
+
+def test_load_checkpoint_errors(tmp_path: Path) -> None:
+    with pytest.raises(CheckpointError, match="no such checkpoint file"):
+        load_checkpoint(tmp_path / "absent.pt")
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"this is not a checkpoint" * 10)
+    with pytest.raises(CheckpointError, match=r"garbage\.pt"):
+        load_checkpoint(garbage)
+
+
+def test_load_checkpoint_refuses_pickled_objects(tmp_path: Path) -> None:
+    path = tmp_path / "object.pt"
+    torch.save({"state_dict": {}, "config": Descriptor()}, path)  # not weights_only-safe
+    with pytest.raises(CheckpointError, match="weights_only=True"):
+        load_checkpoint(path)
+
+
+def test_import_does_not_import_torch() -> None:
+    code = (
+        "import sys, pydnet_engine, pydnet_engine.convert, pydnet_engine.weights; "
+        "sys.exit(1 if 'torch' in sys.modules else 0)"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", code], env=_env(), capture_output=True, text=True
+    )
+    assert result.returncode == 0, result.stderr
+
+
+# --- the command-line tool ---------------------------------------------------------------------
+
+
+def _env() -> dict[str, str]:
+    """The environment with the directory holding pydnet_engine first on PYTHONPATH, so that the
+    subprocess imports the same package as this test (installed, or a development shim)."""
+    env = dict(os.environ)
+    root = str(Path(pydnet_engine.__file__).parent.parent)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
+    return env
+
+
+def _run(*args: str | os.PathLike[str]) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, str(TOOL), *map(str, args)],
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+
+
+def test_cli_success(tmp_path: Path, state_dict: OrderedDict) -> None:
+    checkpoint = tmp_path / "ckpt.pt"
+    torch.save({"state_dict": {"module." + k: v for k, v in state_dict.items()}}, checkpoint)
+    output = tmp_path / "weights.bin"
+    result = _run(
+        checkpoint, output, "--padding", "tf_same", "--input-size", "128x384", "--untrained"
+    )
+    assert result.returncode == 0, result.stderr
+    out = result.stdout
+    assert f"wrote {output} ({output.stat().st_size} bytes)" in out
+    assert "tensors:            82" in out
+    assert f"parameters:         {parameter_count(Descriptor())}" in out
+    assert "padding:            tf_same" in out
+    assert "resize:             tf_legacy" in out  # the default that goes with tf_same
+    assert "input size:         128x384" in out
+    assert "untrained:          yes" in out
+    desc, tensors = decode_weights(output.read_bytes())
+    assert desc == Descriptor(
+        padding="tf_same", resize="tf_legacy", input_height=128, input_width=384, untrained=True
+    )
+    _assert_same(tensors, state_dict)
+
+
+def test_cli_defaults(tmp_path: Path, state_dict: OrderedDict) -> None:
+    checkpoint = tmp_path / "ckpt.pt"
+    torch.save(state_dict, checkpoint)
+    result = _run(checkpoint, tmp_path / "w.bin")
+    assert result.returncode == 0, result.stderr
+    assert decode_weights((tmp_path / "w.bin").read_bytes())[0] == Descriptor()
+
+
+def test_cli_bad_checkpoint(tmp_path: Path, state_dict: OrderedDict) -> None:
+    del state_dict["pyramid.conv3b.weight"]
+    state_dict["pyramid.conv1a.weight"] = torch.zeros(16, 3, 5, 5)
+    checkpoint = tmp_path / "bad.pt"
+    torch.save(state_dict, checkpoint)
+    result = _run(checkpoint, tmp_path / "w.bin")
+    assert result.returncode == 2
+    assert "missing tensors (1): pyramid.conv3b.weight" in result.stderr
+    assert "pyramid.conv1a.weight: got (16, 3, 5, 5) expected (16, 3, 3, 3)" in result.stderr
+    assert "Traceback" not in result.stderr
+    assert not (tmp_path / "w.bin").exists()
+    assert result.stdout == ""
+
+
+def test_cli_missing_checkpoint(tmp_path: Path) -> None:
+    result = _run(tmp_path / "absent.pt", tmp_path / "w.bin")
+    assert result.returncode == 2
+    assert "no such checkpoint file" in result.stderr and "Traceback" not in result.stderr
+
+
+@pytest.mark.parametrize("size", ["100x512", "256", "256x512x3", "axb", "0x512"])
+def test_cli_bad_input_size(tmp_path: Path, size: str) -> None:
+    result = _run(tmp_path / "ckpt.pt", tmp_path / "w.bin", "--input-size", size)
+    assert result.returncode == 2
+    assert "usage:" in result.stderr and "--input-size" in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+def test_cli_help_mentions_default_resize() -> None:
+    result = _run("--help")
+    assert result.returncode == 0
+    text = " ".join(result.stdout.split())
+    assert "half_pixel with --padding torch, tf_legacy with --padding tf_same" in text

@@ -1,0 +1,113 @@
+#!/usr/bin/env python3
+"""Compare the engine with the PyTorch reference on one input, at every level.
+
+    python tools/check.py ckpt.pt weights.bin [--image PATH] [--layers] [--tolerance 1e-5]
+
+The reference is pydnet_engine.torch_reference.PyDNet with the checkpoint's weights and the
+conventions recorded in weights.bin, run in float64; the engine runs weights.bin. Both see the same
+network input (the image resized by the engine to the model's input size). Prints the max abs and
+max relative error of the disparity per level (and per layer with --layers) and exits 1 when any
+level's max abs error exceeds the tolerance, 2 on bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import warnings
+
+import numpy as np
+
+
+def _load_image(path: str | None) -> tuple[np.ndarray, str]:
+    if path is not None:
+        from PIL import Image
+
+        with Image.open(path) as im:
+            return np.asarray(im.convert("RGB")), path
+    try:
+        from skimage import data
+
+        return data.astronaut(), "scikit-image astronaut"
+    except ImportError:
+        rng = np.random.default_rng(0)
+        return (rng.random((256, 512, 3)) * 255).astype(np.uint8), "random noise (seed 0)"
+
+
+def _parse_size(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size must be HxW, got {text!r}") from None
+    return h, w
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("checkpoint", help="PyTorch checkpoint (.pt) the weights came from")
+    parser.add_argument("weights", help="weights.bin made from it by tools/convert.py")
+    parser.add_argument("--image", help="input image (default: a scikit-image photograph)")
+    parser.add_argument("--size", type=_parse_size, help="network input HxW (default: nominal)")
+    parser.add_argument("--layers", action="store_true", help="also compare every layer")
+    parser.add_argument("--tolerance", type=float, default=1e-5, help="max abs error allowed")
+    parser.add_argument("--threads", type=int, help="engine threads (default: all cores)")
+    args = parser.parse_args(argv)
+
+    import torch
+
+    import pydnet_engine
+    from pydnet_engine import torch_reference as ref
+    from pydnet_engine.convert import CheckpointError, load_checkpoint, state_dict_to_tensors
+    from pydnet_engine.weights import read_weights
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", pydnet_engine.UntrainedModelWarning)
+            model = pydnet_engine.load(args.weights, threads=args.threads)
+        desc, _ = read_weights(args.weights)
+        tensors = state_dict_to_tensors(load_checkpoint(args.checkpoint), desc)
+        img, source = _load_image(args.image)
+        x = model.prepare(img, size=args.size)
+    except (pydnet_engine.PyDNetError, CheckpointError, OSError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+    net = ref.PyDNet.from_descriptor(desc)
+    net.load_state_dict({k: torch.from_numpy(v) for k, v in tensors.items()})
+    net = net.double().eval()
+    t = torch.from_numpy(x.astype(np.float64)).permute(2, 0, 1)[None]
+    h, w = x.shape[:2]
+    print(f"input: {source}, network size {h}x{w}, padding {desc.padding}, resize {desc.resize}")
+    print("level  max abs err  max rel err  disparity range")
+    worst = 0.0
+    for level in range(1, desc.num_levels + 1):
+        got = model.run_network(x, level).astype(np.float64)
+        with torch.no_grad():
+            want = ref.resize_bilinear(net(t, level=level), (h, w), desc.resize)[0, 0].numpy()
+        abs_err = float(np.abs(got - want).max())
+        rel_err = float((np.abs(got - want) / np.maximum(np.abs(want), 1e-12)).max())
+        worst = max(worst, abs_err)
+        flag = "" if abs_err <= args.tolerance else "  ABOVE TOLERANCE"
+        print(
+            f"{level:5d}  {abs_err:11.3e}  {rel_err:11.3e}  "
+            f"[{want.min():.4f}, {want.max():.4f}]{flag}"
+        )
+        if args.layers:
+            layers = model.layers(x, level)
+            with torch.no_grad():
+                reference = net.forward_layers(t, level)
+            for name, value in reference.items():
+                r = value[0].permute(1, 2, 0).numpy()
+                e = np.abs(layers[name].astype(np.float64) - r)
+                rel = (e / np.maximum(np.abs(r), 1e-6)).max()
+                print(
+                    f"       {name:24s} {e.max():11.3e}  {rel:11.3e}  max |x| {np.abs(r).max():.3g}"
+                )
+    ok = worst <= args.tolerance
+    verdict = "OK" if ok else "FAIL"
+    print(f"{verdict}: worst max abs error {worst:.3e}, tolerance {args.tolerance:g}")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
