@@ -1,44 +1,68 @@
 """cffi build script (API mode) for pydnet_engine._pydnet.
 
-The declarations come from the C headers themselves (the region between their CDEF markers), so the
-binding cannot drift from the library: csrc/ is the single source of truth.
+The declarations come from the C headers themselves (the region between their CDEF markers) and
+the source list and flags from csrc/sources.mk, so the binding cannot drift from the library:
+csrc/ is the single source of truth. setup.py compiles the ISA-specific files with their own flags
+(isa_sources) and links them in.
 """
 
 from __future__ import annotations
 
 import os
+import platform
 import re
 
 from cffi import FFI
 
-# Paths relative to the project root (the directory of setup.py), as setuptools wants them.
 _HERE = os.path.dirname(os.path.abspath(__file__))
 _ROOT = os.path.dirname(_HERE)
-_CSRC = "csrc"
 
-LIBRARY_SOURCES = [
-    "csrc/src/model.c",
-    "csrc/src/loader.c",
-    "csrc/src/dispatch.c",
-    "csrc/kernels/gemm_scalar.c",
-    "csrc/kernels/conv3x3_im2col.c",
-    "csrc/kernels/deconv2x2_scalar.c",
-    "csrc/kernels/resize_scalar.c",
-    "csrc/kernels/head_scalar.c",
-]
 
-COMPILE_ARGS = ["-std=c11", "-O3", "-fopenmp", "-fvisibility=hidden"]
-LINK_ARGS = ["-fopenmp"]
+def _read(relative_path: str) -> str:
+    with open(os.path.join(_ROOT, relative_path), encoding="utf-8") as f:
+        return f.read()
+
+
+def make_variables() -> dict[str, list[str]]:
+    """The NAME = words assignments of csrc/sources.mk (with line continuations)."""
+    text = _read("csrc/sources.mk").replace("\\\n", " ")
+    variables = {}
+    for line in text.splitlines():
+        match = re.match(r"^\s*([A-Za-z0-9_]+)\s*=\s*(.*)$", line)
+        if match:
+            variables[match.group(1)] = match.group(2).split()
+    return variables
+
+
+def isa_sources(machine: str | None = None) -> list[tuple[str, list[str]]]:
+    """(source path relative to the project root, its own flags) of this machine's ISA kernels."""
+    machine = (machine or platform.machine()).lower()
+    v = make_variables()
+    if machine in ("x86_64", "amd64"):
+        names = v.get("PYDNET_SOURCES_X86_64", [])
+    elif machine in ("aarch64", "arm64"):
+        names = v.get("PYDNET_SOURCES_AARCH64", [])
+    else:
+        names = []
+    out = []
+    for name in names:
+        stem = os.path.splitext(os.path.basename(name))[0]
+        out.append((f"csrc/{name}", v.get(f"PYDNET_FLAGS_{stem}", [])))
+    return out
 
 
 def _cdef_region(relative_path: str, marker: str) -> str:
-    with open(os.path.join(_ROOT, relative_path), encoding="utf-8") as f:
-        text = f.read()
+    text = _read(relative_path)
     match = re.search(rf"/\* {marker}_BEGIN \*/(.*?)/\* {marker}_END \*/", text, re.S)
     if match is None:
         raise RuntimeError(f"{relative_path}: no {marker}_BEGIN/_END region")
     return match.group(1).replace("PYDNET_API ", "")
 
+
+_VARIABLES = make_variables()
+COMPILE_ARGS = _VARIABLES["PYDNET_CFLAGS"]
+LINK_ARGS = ["-fopenmp"]
+INCLUDE_DIRS = ["csrc/include", "csrc/kernels"]
 
 ffibuilder = FFI()
 ffibuilder.cdef(
@@ -49,12 +73,8 @@ ffibuilder.cdef(
 ffibuilder.set_source(
     "pydnet_engine._pydnet",
     '#include "pydnet.h"\n#include "kernels.h"\n',
-    sources=LIBRARY_SOURCES,
-    include_dirs=[f"{_CSRC}/include", f"{_CSRC}/kernels"],
+    sources=[f"csrc/{s}" for s in _VARIABLES["PYDNET_SOURCES"]],
+    include_dirs=INCLUDE_DIRS,
     extra_compile_args=COMPILE_ARGS,
     extra_link_args=LINK_ARGS,
 )
-
-if __name__ == "__main__":
-    os.chdir(_ROOT)
-    ffibuilder.compile(verbose=True)

@@ -110,8 +110,8 @@ def main(argv: list[str] | None = None) -> int:
         Image.fromarray(colorize(disparity)).save(args.output)
     h, w = model.network_size(args.size)
     print(
-        f"{source} ({img.shape[1]}x{img.shape[0]}) -> {args.output}: level {args.level}, "
-        f"network input {w}x{h}, {model.threads} threads, {elapsed * 1e3:.1f} ms (first call)"
+        f"{source} ({img.shape[0]}x{img.shape[1]}) -> {args.output}: level {args.level}, "
+        f"network input {h}x{w}, {model.threads} threads, {elapsed * 1e3:.1f} ms (first call)"
     )
     if args.timing:
         x = model.prepare(img, size=args.size)

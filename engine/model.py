@@ -18,6 +18,7 @@ from ._pydnet import ffi, lib
 from .errors import InvalidInputError, UntrainedModelWarning, error_for_status
 
 PADDINGS = ("torch", "tf_same")
+ISAS = ("auto", "scalar", "avx2", "avx512", "neon")  # pydnet_isa order
 RESIZES = ("half_pixel", "tf_legacy")
 MAX_SIDE = 16384
 
@@ -62,6 +63,15 @@ def _check_threads(threads: Any) -> int:
     if threads > 1024:
         raise InvalidInputError(f"threads must be at most 1024, got {threads}")
     return int(threads)
+
+
+def _check_isa(isa: Any) -> int:
+    """The pydnet_isa value of `isa`; None means $PYDNET_ISA, else "auto"."""
+    if isa is None:
+        isa = os.environ.get("PYDNET_ISA") or "auto"
+    if not isinstance(isa, str) or isa.lower() not in ISAS:
+        raise InvalidInputError(f"isa must be one of {', '.join(ISAS)}, got {isa!r}")
+    return ISAS.index(isa.lower())
 
 
 def _as_rgb_float(img: Any, channels: str) -> np.ndarray:
@@ -137,13 +147,14 @@ class Model:
             parameter_count=info.parameter_count,
         )
         self.threads = int(lib.pydnet_get_threads(self._handle))
+        self.isa = ffi.string(lib.pydnet_isa_name(lib.pydnet_get_isa(self._handle))).decode()
 
     def __repr__(self) -> str:
         i = self.info
         return (
             f"<pydnet_engine.Model {self._source!r}: {i.num_levels} levels, "
             f"{i.parameter_count} parameters, padding={i.padding}, resize={i.resize}, "
-            f"input {i.input_size[0]}x{i.input_size[1]}, threads={self.threads}"
+            f"input {i.input_size[0]}x{i.input_size[1]}, threads={self.threads}, isa={self.isa}"
             f"{', UNTRAINED' if i.untrained else ''}>"
         )
 
@@ -239,6 +250,40 @@ class Model:
         self._run(x, level, (x.shape[0], x.shape[1]), collected.__setitem__)
         return collected
 
+    def profile(self, x: np.ndarray, level: int = 1, repeats: int = 20) -> dict[str, Any]:
+        """Per-layer timing measured by the C library (pydnet_profile) on a prepared input:
+        {"layers": [{name, kernel, shape, macs, median_ms}, ...], "total_ms": median of whole
+        inferences}. Layer times run from barrier to barrier, all threads included."""
+        level = _check_level(level, self.info.num_levels)
+        x = self._check_network_input(x)
+        if isinstance(repeats, bool) or not isinstance(repeats, int) or not 1 <= repeats <= 100000:
+            raise InvalidInputError(f"repeats must be an integer 1..100000, got {repeats!r}")
+        max_rows = 64
+        rows = ffi.new("pydnet_layer_profile[]", max_rows)
+        count = ffi.new("int32_t *")
+        total = ffi.new("double *")
+        error = ffi.new("pydnet_error *")
+        workspace = self._acquire()
+        try:
+            status = lib.pydnet_profile(
+                self._handle, workspace, ffi.from_buffer("float[]", x), x.shape[0], x.shape[1],
+                level, repeats, rows, max_rows, count, total, error,
+            )  # fmt: skip
+        finally:
+            self._release(workspace)
+        _raise_for(status, error)
+        layers = [
+            {
+                "name": ffi.string(r.name).decode(),
+                "kernel": ffi.string(r.kernel).decode(),
+                "shape": (r.height, r.width, r.channels),
+                "macs": int(r.macs),
+                "median_ms": float(r.median_ms),
+            }
+            for r in rows[0 : min(count[0], max_rows)]
+        ]
+        return {"layers": layers, "total_ms": float(total[0])}
+
     def _check_network_input(self, x: Any) -> np.ndarray:
         if not isinstance(x, np.ndarray) or x.dtype != np.float32 or x.ndim != 3 or x.shape[2] != 3:
             raise InvalidInputError("the network input must be a float32 HxWx3 array")
@@ -307,30 +352,43 @@ def _finish_load(status: int, out: Any, error: Any, threads: int, source: str) -
     return model
 
 
-def _options(threads: Any) -> Any:
+def _options(threads: Any, isa: Any) -> Any:
     options = ffi.new("pydnet_options *")
     lib.pydnet_options_init(options)
     options.threads = _check_threads(threads)
+    options.isa = _check_isa(isa)
     return options
 
 
-def load(path: str | os.PathLike[str], threads: int | None = None) -> Model:
-    """Loads a weights.bin file (see tools/convert.py). threads: None for all cores."""
+def load(
+    path: str | os.PathLike[str], threads: int | None = None, *, isa: str | None = None
+) -> Model:
+    """Loads a weights.bin file (see tools/convert.py). threads: None for all cores. isa: "auto"
+    (the best this CPU supports), or force "scalar", "avx2", "avx512" or "neon" (an ISA the CPU
+    lacks raises UnsupportedError); None reads $PYDNET_ISA, else "auto"."""
     if not isinstance(path, (str, os.PathLike)):
         raise InvalidInputError(f"path must be a str or os.PathLike, got {type(path).__name__}")
-    options = _options(threads)
+    encoded = os.fsencode(path)
+    if b"\0" in encoded:
+        raise InvalidInputError(f"path {os.fspath(path)!r} contains a NUL character")
+    options = _options(threads, isa)
     out = ffi.new("pydnet_model **")
     error = ffi.new("pydnet_error *")
-    status = lib.pydnet_load_from_file(os.fsencode(path), options, out, error)
+    status = lib.pydnet_load_from_file(encoded, options, out, error)
     return _finish_load(status, out, error, options.threads, os.fspath(path))
 
 
-def load_bytes(data: bytes, threads: int | None = None, source: str = "<memory>") -> Model:
-    """Loads a weights.bin image held in memory."""
+def load_bytes(
+    data: bytes, threads: int | None = None, source: str = "<memory>", *, isa: str | None = None
+) -> Model:
+    """Loads a weights.bin image held in memory; arguments as for load()."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise InvalidInputError(f"data must be bytes, got {type(data).__name__}")
-    options = _options(threads)
+    options = _options(threads, isa)
     out = ffi.new("pydnet_model **")
     error = ffi.new("pydnet_error *")
-    status = lib.pydnet_load_from_memory(ffi.from_buffer(data), len(data), options, out, error)
+    # Released on return, so no buffer export of `data` outlives the call (not even through a
+    # traceback that keeps this frame).
+    with ffi.from_buffer(data) as buffer:
+        status = lib.pydnet_load_from_memory(buffer, ffi.sizeof(buffer), options, out, error)
     return _finish_load(status, out, error, options.threads, source)

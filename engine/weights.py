@@ -43,6 +43,7 @@ ENTRY_SIZE = 96
 ALIGNMENT = 64
 MAX_LEVELS = 8
 MAX_CHANNELS = 4096
+MAX_INPUT_SIZE = 16384
 NAME_SIZE = 48
 DTYPE_FLOAT32 = 1
 FLAG_UNTRAINED = 1
@@ -161,9 +162,10 @@ class Descriptor:
         multiple = 2**self.num_levels
         for name in ("input_height", "input_width"):
             value = getattr(self, name)
-            if value <= 0 or value % multiple != 0 or value > 0xFFFFFFFF:
+            if value <= 0 or value % multiple != 0 or value > MAX_INPUT_SIZE:
                 raise ValueError(
-                    f"{name} must be a positive multiple of 2**num_levels = {multiple}, got {value}"
+                    f"{name} must be a positive multiple of 2**num_levels = {multiple}, at most "
+                    f"{MAX_INPUT_SIZE}, got {value}"
                 )
         if not isinstance(self.untrained, (bool, np.bool_)):
             raise ValueError(f"untrained must be a bool, got {self.untrained!r}")
@@ -422,6 +424,8 @@ def decode_weights(
         )
     if header_size != HEADER_SIZE:
         raise _descriptor_error(f"header_size is {header_size}, expected {HEADER_SIZE}")
+    if reserved != 0:
+        raise _descriptor_error(f"the preamble's reserved field is {reserved}, expected 0")
     if size < file_size:
         raise WeightsFormatError(
             "PYDNET_ERROR_TRUNCATED",
@@ -438,8 +442,6 @@ def decode_weights(
             f"checksum mismatch: the header says CRC-32 0x{checksum:08x}, the contents give "
             f"0x{actual:08x}; the file is corrupt",
         )
-    if reserved != 0:
-        raise _descriptor_error(f"the preamble's reserved field is {reserved}, expected 0")
 
     fields = _DESCRIPTOR.unpack_from(view, _PREAMBLE.size)
     num_levels = fields[0]
@@ -485,9 +487,10 @@ def decode_weights(
         raise _descriptor_error(f"tensor_table_offset is {table_offset}, expected {HEADER_SIZE}")
     table_end = HEADER_SIZE + ENTRY_SIZE * count
     if table_end > file_size:
-        raise _tensor_error(
+        raise WeightsFormatError(
+            "PYDNET_ERROR_TRUNCATED",
             f"the tensor table ({count} entries) ends at byte {table_end}, past the end of the "
-            f"file ({file_size} bytes)"
+            f"file ({file_size} bytes)",
         )
 
     ranges: list[tuple[int, int, str]] = []

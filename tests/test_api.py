@@ -186,3 +186,60 @@ def test_info(model):
     assert i.tensor_count == 82 and not i.untrained
     assert i.leaky_alpha == pytest.approx(0.2) and i.output_scale == pytest.approx(0.3)
     assert "1971624 parameters" in repr(model)
+
+
+def test_isa_option(monkeypatch):
+    from pydnet_engine._pydnet import lib
+
+    data = model_bytes()
+    auto = pydnet_engine.load_bytes(data, isa="auto")
+    assert auto.isa in ("avx512", "avx2", "neon", "scalar")
+    assert pydnet_engine.load_bytes(data, isa="scalar").isa == "scalar"
+    monkeypatch.setenv("PYDNET_ISA", "scalar")
+    assert pydnet_engine.load_bytes(data).isa == "scalar"
+    monkeypatch.setenv("PYDNET_ISA", "sse9")
+    with pytest.raises(InvalidInputError, match="isa"):
+        pydnet_engine.load_bytes(data)
+    monkeypatch.delenv("PYDNET_ISA")
+    for isa in ("avx2", "avx512", "neon"):
+        index = ("auto", "scalar", "avx2", "avx512", "neon").index(isa)
+        if lib.pyd_isa_supported(index):
+            assert pydnet_engine.load_bytes(data, isa=isa).isa == isa
+        else:
+            with pytest.raises(pydnet_engine.UnsupportedError, match=isa):
+                pydnet_engine.load_bytes(data, isa=isa)
+    with pytest.raises(InvalidInputError):
+        pydnet_engine.load_bytes(data, isa=3)
+
+
+def test_profile_rows(model):
+    """The per-layer profile lists every layer in execution order with its output shape and its
+    multiply-accumulates, counted here independently from the architecture."""
+    x = random_input(256, 512)
+    result = model.profile(x, level=2, repeats=2)
+    names = [r["name"] for r in result["layers"]]
+    assert names == [*model.layers(x, level=2), "resize"]
+    enc, dec, up = (16, 32, 64, 96, 128, 192), (96, 64, 32, 8), 8
+    expected = {}
+    cin = 3
+    for i, c in enumerate(enc, start=1):
+        pixels = (256 >> i) * (512 >> i)
+        expected[f"pyramid.conv{i}a"] = pixels * 9 * cin * c
+        expected[f"pyramid.conv{i}b"] = pixels * 9 * c * c
+        cin = c
+    for k in range(6, 1, -1):
+        pixels = (256 >> k) * (512 >> k)
+        c = enc[k - 1] + (up if k < 6 else 0)
+        for j, d in enumerate(dec):
+            expected[f"L{k}.estimator.disp{j + 3}"] = pixels * 9 * c * d
+            c = d
+        if k > 2:
+            expected[f"L{k}.upsampler"] = pixels * 4 * 8 * up
+    rows = {r["name"]: r for r in result["layers"]}
+    for name, macs in expected.items():
+        assert rows[name]["macs"] == macs, name
+    assert rows["L2.estimator.disp4"]["shape"] == (64, 128, 64)
+    assert rows["resize"]["shape"] == (256, 512, 1)
+    assert all(r["median_ms"] >= 0 for r in result["layers"]) and result["total_ms"] > 0
+    with pytest.raises(InvalidInputError):
+        model.profile(x, level=2, repeats=0)

@@ -19,6 +19,16 @@ TOLERANCE = 1e-5
 LEVELS = range(1, 7)
 
 
+def runnable_isas() -> list[str]:
+    from pydnet_engine._pydnet import lib
+
+    names = ["scalar", "avx2", "avx512", "neon"]
+    return [n for i, n in enumerate(names, start=1) if lib.pyd_isa_supported(i)]
+
+
+ISAS = runnable_isas()
+
+
 def reference_model(padding: str, resize: str):
     return ref.load_weights_bytes(model_bytes(padding, resize)).double()
 
@@ -39,9 +49,15 @@ def pair(request):
     return model, reference_model(padding, resize), resize
 
 
+@pytest.mark.parametrize("isa", ISAS)
 @pytest.mark.parametrize("size", [(256, 512), (320, 640)])
-def test_network_matches_reference(pair, size):
-    model, net, resize = pair
+def test_network_matches_reference(pair, size, isa):
+    """Every ISA path this CPU can run (each its own micro-kernels) against the reference."""
+    _, net, resize = pair
+    model = pydnet_engine.load_bytes(
+        model_bytes(net.descriptor.padding, resize), threads=2, isa=isa
+    )
+    assert model.isa == isa
     x = random_input(*size, seed=size[0])
     for level in LEVELS:
         got = model.run_network(x, level)

@@ -63,6 +63,14 @@ typedef enum pydnet_resize {
     PYDNET_RESIZE_TF_LEGACY = 1   /* src = dst * in / out, as TF1 resize_images */
 } pydnet_resize;
 
+typedef enum pydnet_isa {
+    PYDNET_ISA_AUTO = 0,    /* the best this CPU supports */
+    PYDNET_ISA_SCALAR = 1,  /* the portable C reference kernels */
+    PYDNET_ISA_AVX2 = 2,    /* x86-64 AVX2 + FMA */
+    PYDNET_ISA_AVX512 = 3,  /* x86-64 AVX-512F */
+    PYDNET_ISA_NEON = 4     /* AArch64 NEON */
+} pydnet_isa;
+
 #define PYDNET_FLAG_UNTRAINED 1
 
 typedef struct pydnet_error {
@@ -90,7 +98,17 @@ typedef struct pydnet_info {
 
 typedef struct pydnet_options {
     int32_t threads;            /* OpenMP threads per inference; 0 = all cores */
+    int32_t isa;                /* a pydnet_isa; a forced ISA the CPU lacks fails the load */
 } pydnet_options;
+
+/* One row of pydnet_profile: a layer in execution order. */
+typedef struct pydnet_layer_profile {
+    char name[32];              /* as in pydnet_tensor_view */
+    char kernel[48];            /* the algorithm and micro-kernel that ran it */
+    int32_t height, width, channels;   /* its output */
+    int64_t macs;               /* multiply-accumulates */
+    double median_ms;           /* median over the repeats, all threads, barrier to barrier */
+} pydnet_layer_profile;
 
 typedef struct pydnet_model pydnet_model;
 typedef struct pydnet_workspace pydnet_workspace;
@@ -111,7 +129,7 @@ typedef void (*pydnet_layer_hook)(void *user_data, const pydnet_tensor_view *vie
 /* A static string naming a status, e.g. "PYDNET_ERROR_CHECKSUM". */
 PYDNET_API const char *pydnet_status_string(pydnet_status status);
 
-/* Sets `options` to the defaults (threads = 0: all cores). */
+/* Sets `options` to the defaults (threads = 0: all cores; isa = auto). */
 PYDNET_API void pydnet_options_init(pydnet_options *options);
 
 /* Loads a weights.bin file. `options` may be NULL for the defaults. On success *model is a new
@@ -133,6 +151,12 @@ PYDNET_API pydnet_status pydnet_get_info(const pydnet_model *model, pydnet_info 
 
 /* The number of threads one inference on this model uses. */
 PYDNET_API int32_t pydnet_get_threads(const pydnet_model *model);
+
+/* The ISA whose kernels the model runs (a pydnet_isa, never AUTO). */
+PYDNET_API int32_t pydnet_get_isa(const pydnet_model *model);
+
+/* A static name for a pydnet_isa: "auto", "scalar", "avx2", "avx512", "neon". */
+PYDNET_API const char *pydnet_isa_name(int32_t isa);
 
 /* Creates a workspace for inference on `model`: the scratch memory of one inference at a time.
  * It grows to the largest input size used and is then reused without allocating. The model must
@@ -163,6 +187,18 @@ PYDNET_API pydnet_status pydnet_infer_with_hook(const pydnet_model *model,
                                                 float *disparity, int32_t out_height,
                                                 int32_t out_width, pydnet_layer_hook hook,
                                                 void *user_data, pydnet_error *error);
+
+/* Profiles inference at `level`: runs it `repeats` times and returns one row per layer in
+ * execution order (at most max_rows; *row_count is the number of layers, which may be larger) with
+ * the median time of each, and in *total_median_ms the median time of whole pydnet_infer calls
+ * measured separately. Timing is done in the library (omp_get_wtime at the barrier that ends each
+ * layer). Allocates for its bookkeeping; not for the hot path. */
+PYDNET_API pydnet_status pydnet_profile(const pydnet_model *model, pydnet_workspace *workspace,
+                                        const float *image, int32_t height, int32_t width,
+                                        int32_t level, int32_t repeats,
+                                        pydnet_layer_profile *rows, int32_t max_rows,
+                                        int32_t *row_count, double *total_median_ms,
+                                        pydnet_error *error);
 
 /* Bilinear resize of an interleaved image (src_height x src_width x channels floats) to
  * dst_height x dst_width x channels, with a pydnet_resize convention. For preparing network input. */

@@ -1,75 +1,178 @@
-/* 3x3 convolution as im2col + GEMM, in panels of PYD_IM2COL_PANEL_PIXELS output pixels so that the
- * patch matrix of a panel stays in L2 and the full im2col matrix is never materialised. */
+/* 3x3 convolution as im2col + GEMM. The patch matrix is built in panels of whole micro-kernel
+ * tiles sized to stay in L2 (never the full im2col matrix), and multiplied by the weights packed
+ * at load for the layer's micro-kernel, with bias and activation in the micro-kernel's epilogue. */
+#include <stdlib.h>
 #include <string.h>
 
 #include "kernels.h"
 
-void pyd_conv3x3_pack_weights(int32_t in_channels, int32_t out_channels, const float *weights_oihw,
-                              float *packed) {
-    const size_t cin = (size_t)in_channels, cout = (size_t)out_channels;
+/* Floats of one im2col panel: 192 KiB, which leaves room in a 1-2 MiB L2 for a block of packed
+ * weights (up to 9 * 192 * 32 floats). */
+#define PANEL_FLOATS (48u * 1024u)
+
+static size_t div_up(size_t a, size_t b) { return (a + b - 1) / b; }
+
+size_t pyd_conv3x3_packed_floats(int32_t in_channels, int32_t out_channels, uint32_t nr) {
+    const size_t blocks = div_up((size_t)out_channels, nr);
+    return blocks * nr * (9u * (size_t)in_channels + 1u);
+}
+
+void pyd_conv3x3_pack(int32_t in_channels, int32_t out_channels, uint32_t nr,
+                      const float *weights_oihw, const float *bias, float *packed) {
+    const size_t cin = (size_t)in_channels, cout = (size_t)out_channels, k = 9 * cin;
+    const size_t blocks = div_up(cout, nr);
+    memset(packed, 0, pyd_conv3x3_packed_floats(in_channels, out_channels, nr) * sizeof(float));
+    float *packed_bias = packed + blocks * k * nr;
     for (size_t co = 0; co < cout; co++) {
+        float *block = packed + (co / nr) * k * nr + co % nr;
         for (size_t ci = 0; ci < cin; ci++) {
             for (size_t t = 0; t < 9; t++) {
                 /* row (ky * 3 + kx) * cin + ci of the GEMM's B operand */
-                packed[(t * cin + ci) * cout + co] = weights_oihw[(co * cin + ci) * 9 + t];
+                block[(t * cin + ci) * nr] = weights_oihw[(co * cin + ci) * 9 + t];
             }
+        }
+        packed_bias[co] = bias[co];
+    }
+}
+
+/* Whole micro-kernel tiles per panel: as many as fit PANEL_FLOATS, at least one. */
+static size_t tiles_per_panel_max(size_t k, size_t mr) {
+    const size_t n = PANEL_FLOATS / (k * mr);
+    return n > 0 ? n : 1;
+}
+
+size_t pyd_conv3x3_scratch_floats(int32_t in_channels, uint32_t mr) {
+    const size_t k = 9 * (size_t)in_channels;
+    return tiles_per_panel_max(k, mr) * mr * k;
+}
+
+/* memcpy, without a library call for the short runs of the first layers (3 to 48 floats). */
+static inline void copy_floats(float *dst, const float *src, size_t n) {
+    if (n >= 64) {
+        memcpy(dst, src, n * sizeof(float));
+    } else {
+        for (size_t i = 0; i < n; i++) {
+            dst[i] = src[i];
         }
     }
 }
 
-size_t pyd_conv3x3_scratch_floats(const pyd_conv3x3_shape *shape) {
-    return (size_t)PYD_IM2COL_PANEL_PIXELS * 9u * (size_t)shape->in_channels;
-}
-
-/* Gathers the 3x3 patches of output pixels [first, first + count) into rows of `panel`. */
+/* Gathers the 3x3 patches of output pixels [first, first + count) into rows of `panel`, and
+ * zero rows up to `rows` so that the last micro-kernel tile reads defined values. */
 static void im2col_panel(const pyd_conv3x3_shape *s, const float *input, size_t first, size_t count,
-                         float *panel) {
+                         size_t rows, float *panel) {
     const size_t cin = (size_t)s->in_channels;
     const size_t krow = 9 * cin;
+    int32_t oy = (int32_t)(first / (size_t)s->out_width);
+    int32_t ox = (int32_t)(first % (size_t)s->out_width);
+    /* When pixels are dense (in_stride == cin) a row of three taps is one contiguous run of
+     * 3 * cin floats, whatever the stride. */
+    const int dense_rows = s->in_stride == s->in_channels;
     for (size_t p = 0; p < count; p++) {
-        const size_t pixel = first + p;
-        const int32_t oy = (int32_t)(pixel / (size_t)s->out_width);
-        const int32_t ox = (int32_t)(pixel % (size_t)s->out_width);
         float *dst = panel + p * krow;
+        const int32_t ix0 = ox * s->stride - s->pad_left;
+        const int inside_x = ix0 >= 0 && ix0 + 2 < s->in_width;
         for (int32_t ky = 0; ky < 3; ky++) {
             const int32_t iy = oy * s->stride - s->pad_top + ky;
+            float *taps = dst + (size_t)ky * 3 * cin;
+            if (iy < 0 || iy >= s->in_height) {
+                memset(taps, 0, 3 * cin * sizeof(float));
+                continue;
+            }
+            const float *row = input + (size_t)iy * (size_t)s->in_width * (size_t)s->in_stride;
+            if (dense_rows && inside_x) {
+                copy_floats(taps, row + (size_t)ix0 * cin, 3 * cin);
+                continue;
+            }
             for (int32_t kx = 0; kx < 3; kx++) {
-                const int32_t ix = ox * s->stride - s->pad_left + kx;
-                float *tap = dst + (size_t)(ky * 3 + kx) * cin;
-                if (iy < 0 || iy >= s->in_height || ix < 0 || ix >= s->in_width) {
+                const int32_t ix = ix0 + kx;
+                float *tap = taps + (size_t)kx * cin;
+                if (ix < 0 || ix >= s->in_width) {
                     memset(tap, 0, cin * sizeof(float));
                 } else {
-                    const float *src =
-                        input + ((size_t)iy * (size_t)s->in_width + (size_t)ix) * (size_t)s->in_stride;
-                    memcpy(tap, src, cin * sizeof(float));
+                    copy_floats(tap, row + (size_t)ix * (size_t)s->in_stride, cin);
                 }
             }
         }
+        if (++ox == s->out_width) {
+            ox = 0;
+            oy++;
+        }
+    }
+    if (rows > count) {
+        memset(panel + count * krow, 0, (rows - count) * krow * sizeof(float));
     }
 }
 
-void pyd_conv3x3_im2col_gemm(const pyd_conv3x3_shape *s, const float *input, const float *packed,
-                             const float *bias, float *output, float *scratch, int32_t threads,
-                             pyd_gemm_fn gemm) {
+void pyd_conv3x3_worker(const pyd_conv3x3_shape *s, const pyd_gemm_ukernel *uk,
+                        const float *input, const float *packed, float *output, float *scratch,
+                        int thread, int threads) {
     const size_t pixels = (size_t)s->out_height * (size_t)s->out_width;
-    const size_t panels = (pixels + PYD_IM2COL_PANEL_PIXELS - 1) / PYD_IM2COL_PANEL_PIXELS;
-    const size_t per_thread = pyd_conv3x3_scratch_floats(s);
-    const size_t k = 9 * (size_t)s->in_channels;
-    const long npanels = (long)panels;
-#pragma omp parallel for num_threads(threads) schedule(static) if (threads > 1)
-    for (long i = 0; i < npanels; i++) {
-        float *panel = scratch + (size_t)PYD_THREAD_ID() * per_thread;
-        const size_t first = (size_t)i * PYD_IM2COL_PANEL_PIXELS;
-        const size_t count =
-            pixels - first < PYD_IM2COL_PANEL_PIXELS ? pixels - first : PYD_IM2COL_PANEL_PIXELS;
-        im2col_panel(s, input, first, count, panel);
-        gemm(count, (size_t)s->out_channels, k, panel, k, packed, bias,
-             output + first * (size_t)s->out_stride, (size_t)s->out_stride, s->activation, s->alpha);
+    const size_t k = 9 * (size_t)s->in_channels, mr = uk->mr, nr = uk->nr;
+    const size_t cout = (size_t)s->out_channels, blocks = div_up(cout, nr);
+    const size_t ldc = (size_t)s->out_stride;
+    const float *bias = packed + blocks * k * nr;
+
+    /* The partition is the same in every thread: panels of whole tiles, about four per thread
+     * where the layer is large enough, and for small layers the output channel blocks split too
+     * so that every thread has work. */
+    const size_t tiles = div_up(pixels, mr);
+    size_t per_panel = div_up(tiles, 4 * (size_t)threads);
+    const size_t cap = tiles_per_panel_max(k, mr);
+    per_panel = per_panel < 1 ? 1 : per_panel > cap ? cap : per_panel;
+    const size_t panel_pixels = per_panel * mr, panels = div_up(tiles, per_panel);
+    size_t groups = 1;
+    if (panels < 2 * (size_t)threads) {
+        groups = div_up(2 * (size_t)threads, panels);
+        groups = groups > blocks ? blocks : groups;
+    }
+    size_t begin, end;
+    pyd_share(panels * groups, thread, threads, &begin, &end);
+    size_t built = (size_t)-1; /* the panel whose patches are in scratch */
+    for (size_t task = begin; task < end; task++) {
+        const size_t panel = task / groups, group = task % groups;
+        const size_t first = panel * panel_pixels;
+        const size_t count = pixels - first < panel_pixels ? pixels - first : panel_pixels;
+        const size_t ntiles = div_up(count, mr);
+        if (panel != built) {
+            im2col_panel(s, input, first, count, ntiles * mr, scratch);
+            built = panel;
+        }
+        const size_t block_begin = blocks * group / groups, block_end = blocks * (group + 1) / groups;
+        for (size_t jb = block_begin; jb < block_end; jb++) {
+            const size_t j = jb * nr;
+            const float *b = packed + jb * k * nr;
+            for (size_t t = 0; t < ntiles; t++) {
+                const size_t row = t * mr;
+                uk->fn(count - row < mr ? count - row : mr, cout - j, k, scratch + row * k, k, b,
+                       bias + j, output + (first + row) * ldc + j, ldc, s->activation, s->alpha);
+            }
+        }
     }
 }
 
-void pyd_conv3x3_im2col(const pyd_conv3x3_shape *shape, const float *input, const float *packed,
-                        const float *bias, float *output, float *scratch, int32_t threads) {
-    pyd_conv3x3_im2col_gemm(shape, input, packed, bias, output, scratch, threads,
-                            pyd_f32_gemm__scalar);
+int32_t pyd_conv3x3_run(int32_t ukernel, const pyd_conv3x3_shape *shape, const float *input,
+                        const float *weights_oihw, const float *bias, float *output,
+                        int32_t threads) {
+    const pyd_gemm_ukernel *uk = pyd_gemm_ukernel_at(ukernel);
+    if (uk == NULL || !pyd_isa_supported(uk->isa) || threads < 1) {
+        return -1;
+    }
+    const size_t packed_floats =
+        pyd_conv3x3_packed_floats(shape->in_channels, shape->out_channels, uk->nr);
+    const size_t per_thread = pyd_conv3x3_scratch_floats(shape->in_channels, uk->mr);
+    /* 64-byte aligned, as the micro-kernels load packed weights with aligned loads. */
+    const size_t bytes = (packed_floats + per_thread * (size_t)threads) * sizeof(float);
+    float *packed = aligned_alloc(64, (bytes + 63) / 64 * 64);
+    if (packed == NULL) {
+        return -1;
+    }
+    pyd_conv3x3_pack(shape->in_channels, shape->out_channels, uk->nr, weights_oihw, bias, packed);
+    float *scratch = packed + packed_floats;
+#pragma omp parallel num_threads(threads)
+    pyd_conv3x3_worker(shape, uk, input, packed, output,
+                       scratch + per_thread * (size_t)PYD_THREAD_ID(), PYD_THREAD_ID(),
+                       PYD_TEAM_SIZE());
+    free(packed);
+    return 0;
 }

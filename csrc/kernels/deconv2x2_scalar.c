@@ -14,36 +14,60 @@ void pyd_deconv2x2_pack_weights(int32_t in_channels, int32_t out_channels,
     }
 }
 
-void pyd_deconv2x2s2(int32_t in_height, int32_t in_width, int32_t in_channels, int32_t in_stride,
-                     const float *input, const float *packed, const float *bias,
-                     int32_t out_channels, int32_t out_stride, float *output, int32_t activation,
-                     float alpha, int32_t threads) {
-    const size_t cin = (size_t)in_channels, cout = (size_t)out_channels;
+/* Output channels accumulated at a time, for the four output pixels of one input pixel, in a stack
+ * tile the compiler keeps in vector registers. */
+#define CHUNK 16
+
+void pyd_deconv2x2s2_worker(int32_t in_height, int32_t in_width, int32_t in_channels,
+                            int32_t in_stride, const float *input, const float *packed,
+                            const float *bias, int32_t out_channels, int32_t out_stride,
+                            float *output, int32_t activation, float alpha, int thread,
+                            int threads) {
+    const size_t cin = (size_t)in_channels, cout = (size_t)out_channels, row = 4 * cout;
     const size_t ow = 2 * (size_t)in_width;
-    const long rows = in_height;
-#pragma omp parallel for num_threads(threads) schedule(static) if (threads > 1)
-    for (long y = 0; y < rows; y++) {
+    size_t begin, end;
+    pyd_share((size_t)in_height, thread, threads, &begin, &end);
+    for (size_t y = begin; y < end; y++) {
         for (size_t x = 0; x < (size_t)in_width; x++) {
-            const float *src = input + ((size_t)y * (size_t)in_width + x) * (size_t)in_stride;
-            for (size_t t = 0; t < 4; t++) {
-                const size_t oy = 2 * (size_t)y + t / 2, ox = 2 * x + t % 2;
-                float *dst = output + (oy * ow + ox) * (size_t)out_stride;
-                for (size_t co = 0; co < cout; co++) {
-                    dst[co] = bias[co];
+            const float *src = input + (y * (size_t)in_width + x) * (size_t)in_stride;
+            for (size_t c0 = 0; c0 < cout; c0 += CHUNK) {
+                const size_t n = cout - c0 < CHUNK ? cout - c0 : CHUNK;
+                float acc[4][CHUNK];
+                for (size_t t = 0; t < 4; t++) {
+                    for (size_t j = 0; j < n; j++) {
+                        acc[t][j] = bias[c0 + j];
+                    }
                 }
                 for (size_t ci = 0; ci < cin; ci++) {
                     const float v = src[ci];
-                    const float *w = packed + ci * 4 * cout + t * cout;
-                    for (size_t co = 0; co < cout; co++) {
-                        dst[co] += v * w[co];
+                    const float *w = packed + ci * row + c0;
+                    for (size_t t = 0; t < 4; t++) {
+                        for (size_t j = 0; j < n; j++) {
+                            acc[t][j] += v * w[t * cout + j];
+                        }
                     }
                 }
-                if (activation == PYD_ACTIVATION_LEAKY_RELU) {
-                    for (size_t co = 0; co < cout; co++) {
-                        dst[co] = dst[co] > 0.0f ? dst[co] : dst[co] * alpha;
+                for (size_t t = 0; t < 4; t++) {
+                    float *dst =
+                        output + ((2 * y + t / 2) * ow + 2 * x + t % 2) * (size_t)out_stride + c0;
+                    for (size_t j = 0; j < n; j++) {
+                        const float value = acc[t][j];
+                        dst[j] = activation == PYD_ACTIVATION_LEAKY_RELU && value < 0.0f
+                                     ? value * alpha
+                                     : value;
                     }
                 }
             }
         }
     }
+}
+
+void pyd_deconv2x2s2(int32_t in_height, int32_t in_width, int32_t in_channels, int32_t in_stride,
+                     const float *input, const float *packed, const float *bias,
+                     int32_t out_channels, int32_t out_stride, float *output, int32_t activation,
+                     float alpha, int32_t threads) {
+#pragma omp parallel num_threads(threads)
+    pyd_deconv2x2s2_worker(in_height, in_width, in_channels, in_stride, input, packed, bias,
+                           out_channels, out_stride, output, activation, alpha, PYD_THREAD_ID(),
+                           PYD_TEAM_SIZE());
 }

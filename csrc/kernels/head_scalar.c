@@ -4,12 +4,20 @@
 
 #include "kernels.h"
 
-void pyd_sigmoid_head(const float *input, int32_t height, int32_t width, int32_t in_stride,
-                      float scale, float *output, int32_t threads) {
-    const long n = (long)height * (long)width;
-#pragma omp parallel for num_threads(threads) schedule(static) if (threads > 1 && n > 16384)
-    for (long i = 0; i < n; i++) {
-        const float x = input[(size_t)i * (size_t)in_stride];
+void pyd_sigmoid_head_worker(const float *input, int32_t height, int32_t width,
+                             int32_t in_stride, float scale, float *output, int thread,
+                             int threads) {
+    size_t begin, end;
+    pyd_share((size_t)height * (size_t)width, thread, threads, &begin, &end);
+    for (size_t i = begin; i < end; i++) {
+        const float x = input[i * (size_t)in_stride];
         output[i] = scale / (1.0f + expf(-x));
     }
+}
+
+void pyd_sigmoid_head(const float *input, int32_t height, int32_t width, int32_t in_stride,
+                      float scale, float *output, int32_t threads) {
+#pragma omp parallel num_threads(threads)
+    pyd_sigmoid_head_worker(input, height, width, in_stride, scale, output, PYD_THREAD_ID(),
+                            PYD_TEAM_SIZE());
 }

@@ -35,17 +35,28 @@ typedef struct pyd_conv3x3_shape {
     float alpha;
 } pyd_conv3x3_shape;
 
-/* Packs PyTorch-layout weights [cout][cin][3][3] into the GEMM operand [(ky, kx, ci)][cout]. */
-void pyd_conv3x3_pack_weights(int32_t in_channels, int32_t out_channels, const float *weights_oihw,
-                              float *packed);
+/* The GEMM micro-kernels of this build (kernels.inc), for tests and tools: index 0..count-1. */
+int32_t pyd_gemm_ukernel_count(void);
+const char *pyd_gemm_ukernel_name(int32_t index);
+int32_t pyd_gemm_ukernel_isa(int32_t index);     /* a pydnet_isa */
+int32_t pyd_gemm_ukernel_mr(int32_t index);
+int32_t pyd_gemm_ukernel_nr(int32_t index);
+/* 1 if this CPU (and OS) can run code of the ISA (a pydnet_isa), else 0. */
+int32_t pyd_isa_supported(int32_t isa);
 
-/* Floats of scratch one thread needs for pyd_conv3x3_im2col on this shape. */
-size_t pyd_conv3x3_scratch_floats(const pyd_conv3x3_shape *shape);
+/* Runs one 3x3 convolution with micro-kernel `ukernel` (an index as above) on `threads` threads,
+ * packing the PyTorch-layout weights [cout][cin][3][3] first. Returns 0, or -1 if the kernel
+ * cannot run here or memory ran out. For tests; models pack once at load. */
+int32_t pyd_conv3x3_run(int32_t ukernel, const pyd_conv3x3_shape *shape, const float *input,
+                        const float *weights_oihw, const float *bias, float *output,
+                        int32_t threads);
 
-/* 3x3 convolution by im2col panels + GEMM, bias and activation fused in the GEMM's epilogue.
- * scratch: threads * pyd_conv3x3_scratch_floats(shape) floats. */
-void pyd_conv3x3_im2col(const pyd_conv3x3_shape *shape, const float *input, const float *packed,
-                        const float *bias, float *output, float *scratch, int32_t threads);
+/* Runs one micro-kernel call: C[mr][nr] = act(bias + A[mr][k] B[k][nr]); A has MR readable rows of
+ * lda floats (rows past mr are read, not stored); B is [k][NR] and bias [NR], both 64-byte
+ * aligned, zero past nr. Returns -1 if the kernel cannot run here. */
+int32_t pyd_gemm_ukernel_run(int32_t ukernel, size_t mr, size_t nr, size_t k, const float *a,
+                             size_t lda, const float *b, const float *bias, float *c, size_t ldc,
+                             int32_t activation, float alpha);
 
 /* Packs ConvTranspose2d weights [cin][cout][2][2] into [ci][(dy, dx, co)]. */
 void pyd_deconv2x2_pack_weights(int32_t in_channels, int32_t out_channels,
@@ -70,30 +81,68 @@ void pyd_sigmoid_head(const float *input, int32_t height, int32_t width, int32_t
                       float scale, float *output, int32_t threads);
 /* PYDNET_KERNELS_CDEF_END */
 
-/* GEMM micro-kernel contract: C[m][n] = act(bias[n] + sum_k A[m][k] * B[k][n]) for m < M, n < N.
- * A is row-major with leading dimension lda; B is packed [K][N]; C has leading dimension ldc. */
-typedef void (*pyd_gemm_fn)(size_t m, size_t n, size_t k, const float *a, size_t lda,
-                            const float *b, const float *bias, float *c, size_t ldc,
-                            int32_t activation, float alpha);
+/* GEMM micro-kernel contract (see pyd_gemm_ukernel_run): one MR x NR register tile. */
+typedef void (*pyd_gemm_ukernel_fn)(size_t mr, size_t nr, size_t k, const float *a, size_t lda,
+                                    const float *b, const float *bias, float *c, size_t ldc,
+                                    int32_t activation, float alpha);
 
-void pyd_f32_gemm__scalar(size_t m, size_t n, size_t k, const float *a, size_t lda,
-                          const float *b, const float *bias, float *c, size_t ldc,
-                          int32_t activation, float alpha);
+typedef struct pyd_gemm_ukernel {
+    int32_t isa;            /* a pydnet_isa */
+    const char *name;
+    pyd_gemm_ukernel_fn fn;
+    uint32_t mr, nr;
+} pyd_gemm_ukernel;
 
-/* pyd_conv3x3_im2col with a given GEMM micro-kernel. */
-void pyd_conv3x3_im2col_gemm(const pyd_conv3x3_shape *shape, const float *input,
-                             const float *packed, const float *bias, float *output, float *scratch,
-                             int32_t threads, pyd_gemm_fn gemm);
+#define PYD_GEMM_UKERNEL(isa, fn, mr, nr)                                                         \
+    void fn(size_t, size_t, size_t, const float *, size_t, const float *, const float *, float *,  \
+            size_t, int32_t, float);
+#include "kernels.inc"
+#undef PYD_GEMM_UKERNEL
 
-/* Rows of output pixels one im2col panel holds. */
-#define PYD_IM2COL_PANEL_PIXELS 32
+/* The micro-kernel table of this build, in kernels.inc order. */
+const pyd_gemm_ukernel *pyd_gemm_ukernel_at(int32_t index);
+
+/* Packed 3x3 weights for a micro-kernel of width nr: ceil(cout / nr) blocks of [9 * cin][nr],
+ * then the bias padded to ceil(cout / nr) * nr; zeros past cout. */
+size_t pyd_conv3x3_packed_floats(int32_t in_channels, int32_t out_channels, uint32_t nr);
+void pyd_conv3x3_pack(int32_t in_channels, int32_t out_channels, uint32_t nr,
+                      const float *weights_oihw, const float *bias, float *packed);
+
+/* Floats of im2col scratch one thread needs for a convolution of this shape and micro-kernel. */
+size_t pyd_conv3x3_scratch_floats(int32_t in_channels, uint32_t mr);
+
+/* The share of one 3x3 convolution that thread `thread` of `threads` computes; every thread of
+ * the team calls it with the same arguments and its own scratch, and the caller synchronises. */
+void pyd_conv3x3_worker(const pyd_conv3x3_shape *shape, const pyd_gemm_ukernel *ukernel,
+                        const float *input, const float *packed, float *output, float *scratch,
+                        int thread, int threads);
+
+void pyd_deconv2x2s2_worker(int32_t in_height, int32_t in_width, int32_t in_channels,
+                            int32_t in_stride, const float *input, const float *packed,
+                            const float *bias, int32_t out_channels, int32_t out_stride,
+                            float *output, int32_t activation, float alpha, int thread,
+                            int threads);
+void pyd_resize_bilinear_worker(const float *src, int32_t src_height, int32_t src_width,
+                                int32_t channels, float *dst, int32_t dst_height,
+                                int32_t dst_width, int32_t mode, int thread, int threads);
+void pyd_sigmoid_head_worker(const float *input, int32_t height, int32_t width,
+                             int32_t in_stride, float scale, float *output, int thread,
+                             int threads);
+
+/* [begin, end) of thread `thread`'s share of n items split evenly among `threads`. */
+static inline void pyd_share(size_t n, int thread, int threads, size_t *begin, size_t *end) {
+    *begin = n * (size_t)thread / (size_t)threads;
+    *end = n * (size_t)(thread + 1) / (size_t)threads;
+}
 
 /* OpenMP helpers that also compile without OpenMP. */
 #ifdef _OPENMP
 #include <omp.h>
 #define PYD_THREAD_ID() omp_get_thread_num()
+#define PYD_TEAM_SIZE() omp_get_num_threads()
 #else
 #define PYD_THREAD_ID() 0
+#define PYD_TEAM_SIZE() 1
 #endif
 
 #endif /* PYD_KERNELS_H */

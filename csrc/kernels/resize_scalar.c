@@ -1,6 +1,4 @@
 /* Bilinear resize, in the two conventions PyD-Net checkpoints are trained with. */
-#include <math.h>
-
 #include "kernels.h"
 
 /* Source coordinate of destination index d: the lower neighbour, the upper one and the weight of
@@ -13,7 +11,7 @@ static void source_coord(int32_t d, int32_t in, int32_t out, int32_t mode, int32
     if (src < 0.0f) {
         src = 0.0f;
     }
-    int32_t lo = (int32_t)floorf(src);
+    int32_t lo = (int32_t)src; /* floor, as src >= 0; avoids a libm call per pixel */
     if (lo > in - 1) {
         lo = in - 1;
     }
@@ -22,13 +20,13 @@ static void source_coord(int32_t d, int32_t in, int32_t out, int32_t mode, int32
     *frac = src - (float)lo;
 }
 
-void pyd_resize_bilinear(const float *src, int32_t src_height, int32_t src_width, int32_t channels,
-                         float *dst, int32_t dst_height, int32_t dst_width, int32_t mode,
-                         int32_t threads) {
+void pyd_resize_bilinear_worker(const float *src, int32_t src_height, int32_t src_width,
+                                int32_t channels, float *dst, int32_t dst_height,
+                                int32_t dst_width, int32_t mode, int thread, int threads) {
     const size_t c = (size_t)channels;
-    const long rows = dst_height;
-#pragma omp parallel for num_threads(threads) schedule(static) if (threads > 1)
-    for (long y = 0; y < rows; y++) {
+    size_t begin, end;
+    pyd_share((size_t)dst_height, thread, threads, &begin, &end);
+    for (size_t y = begin; y < end; y++) {
         int32_t y0, y1;
         float fy;
         source_coord((int32_t)y, src_height, dst_height, mode, &y0, &y1, &fy);
@@ -48,4 +46,12 @@ void pyd_resize_bilinear(const float *src, int32_t src_height, int32_t src_width
             }
         }
     }
+}
+
+void pyd_resize_bilinear(const float *src, int32_t src_height, int32_t src_width, int32_t channels,
+                         float *dst, int32_t dst_height, int32_t dst_width, int32_t mode,
+                         int32_t threads) {
+#pragma omp parallel num_threads(threads)
+    pyd_resize_bilinear_worker(src, src_height, src_width, channels, dst, dst_height, dst_width,
+                               mode, PYD_THREAD_ID(), PYD_TEAM_SIZE());
 }

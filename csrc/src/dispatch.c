@@ -1,6 +1,145 @@
-/* dispatch.c: picks the kernels a model uses. The tables are constant; nothing here is mutable. */
+/* dispatch.c: CPU detection and the micro-kernel table. Detection runs at each load (it is a few
+ * cpuid instructions); the table is constant. Nothing here is mutable. */
+#include <string.h>
+
 #include "internal.h"
 
-static const pyd_kernel_table scalar_kernels = {"scalar", pyd_f32_gemm__scalar};
+#if defined(__x86_64__) || defined(_M_X64)
+#define PYD_X86_64 1
+#if defined(__GNUC__)
+#include <cpuid.h>
+#endif
+#endif
 
-const pyd_kernel_table *pyd_select_kernels(void) { return &scalar_kernels; }
+static const pyd_gemm_ukernel ukernels[] = {
+#define PYD_GEMM_UKERNEL(isa, fn, mr, nr) {PYDNET_ISA_##isa, #fn, fn, mr, nr},
+#include "../kernels/kernels.inc"
+#undef PYD_GEMM_UKERNEL
+};
+
+#define UKERNEL_COUNT ((int32_t)(sizeof ukernels / sizeof ukernels[0]))
+
+int32_t pyd_gemm_ukernel_count(void) { return UKERNEL_COUNT; }
+
+const pyd_gemm_ukernel *pyd_gemm_ukernel_at(int32_t index) {
+    return index >= 0 && index < UKERNEL_COUNT ? &ukernels[index] : NULL;
+}
+
+const char *pyd_gemm_ukernel_name(int32_t index) {
+    const pyd_gemm_ukernel *uk = pyd_gemm_ukernel_at(index);
+    return uk != NULL ? uk->name : "";
+}
+
+int32_t pyd_gemm_ukernel_isa(int32_t index) {
+    const pyd_gemm_ukernel *uk = pyd_gemm_ukernel_at(index);
+    return uk != NULL ? uk->isa : -1;
+}
+
+int32_t pyd_gemm_ukernel_mr(int32_t index) {
+    const pyd_gemm_ukernel *uk = pyd_gemm_ukernel_at(index);
+    return uk != NULL ? (int32_t)uk->mr : 0;
+}
+
+int32_t pyd_gemm_ukernel_nr(int32_t index) {
+    const pyd_gemm_ukernel *uk = pyd_gemm_ukernel_at(index);
+    return uk != NULL ? (int32_t)uk->nr : 0;
+}
+
+int32_t pyd_gemm_ukernel_run(int32_t ukernel, size_t mr, size_t nr, size_t k, const float *a,
+                             size_t lda, const float *b, const float *bias, float *c, size_t ldc,
+                             int32_t activation, float alpha) {
+    const pyd_gemm_ukernel *uk = pyd_gemm_ukernel_at(ukernel);
+    if (uk == NULL || !pyd_isa_supported(uk->isa)) {
+        return -1;
+    }
+    uk->fn(mr, nr, k, a, lda, b, bias, c, ldc, activation, alpha);
+    return 0;
+}
+
+#ifdef PYD_X86_64
+/* XGETBV(0): which register states the OS saves on context switches. */
+static uint64_t xgetbv0(void) {
+    uint32_t eax, edx;
+    __asm__ volatile("xgetbv" : "=a"(eax), "=d"(edx) : "c"(0));
+    return (uint64_t)edx << 32 | eax;
+}
+#endif
+
+int32_t pyd_isa_supported(int32_t isa) {
+    switch (isa) {
+    case PYDNET_ISA_SCALAR:
+        return 1;
+#ifdef PYD_X86_64
+    case PYDNET_ISA_AVX2:
+    case PYDNET_ISA_AVX512: {
+        unsigned eax, ebx, ecx, edx;
+        if (!__get_cpuid(1, &eax, &ebx, &ecx, &edx)) {
+            return 0;
+        }
+        const int osxsave = (ecx >> 27) & 1, avx = (ecx >> 28) & 1, fma = (ecx >> 12) & 1;
+        if (!osxsave || !avx || !fma) {
+            return 0;
+        }
+        const uint64_t xcr0 = xgetbv0();
+        if ((xcr0 & 0x6) != 0x6) { /* XMM and YMM state */
+            return 0;
+        }
+        if (!__get_cpuid_count(7, 0, &eax, &ebx, &ecx, &edx)) {
+            return 0;
+        }
+        const int avx2 = (ebx >> 5) & 1, avx512f = (ebx >> 16) & 1;
+        if (isa == PYDNET_ISA_AVX2) {
+            return avx2;
+        }
+        /* AVX-512 also needs the opmask and both halves of the ZMM state enabled by the OS. */
+        return avx2 && avx512f && (xcr0 & 0xE0) == 0xE0;
+    }
+#endif
+#if defined(__aarch64__)
+    case PYDNET_ISA_NEON:
+        return 1;
+#endif
+    default:
+        return 0;
+    }
+}
+
+const char *pydnet_isa_name(int32_t isa) {
+    switch (isa) {
+    case PYDNET_ISA_AUTO: return "auto";
+    case PYDNET_ISA_SCALAR: return "scalar";
+    case PYDNET_ISA_AVX2: return "avx2";
+    case PYDNET_ISA_AVX512: return "avx512";
+    case PYDNET_ISA_NEON: return "neon";
+    default: return "unknown";
+    }
+}
+
+int32_t pyd_best_isa(void) {
+    static const int32_t preference[] = {PYDNET_ISA_AVX512, PYDNET_ISA_AVX2, PYDNET_ISA_NEON};
+    for (size_t i = 0; i < sizeof preference / sizeof preference[0]; i++) {
+        if (pyd_isa_supported(preference[i])) {
+            return preference[i];
+        }
+    }
+    return PYDNET_ISA_SCALAR;
+}
+
+const pyd_gemm_ukernel *pyd_select_gemm(int32_t isa, int32_t out_channels) {
+    /* The ISA's micro-kernel that pads the output channels least; on a tie the wider one (fewer
+     * weight loads per multiply-add). */
+    const pyd_gemm_ukernel *best = NULL;
+    size_t best_padded = 0;
+    for (int32_t i = 0; i < UKERNEL_COUNT; i++) {
+        const pyd_gemm_ukernel *uk = &ukernels[i];
+        if (uk->isa != isa) {
+            continue;
+        }
+        const size_t padded = ((size_t)out_channels + uk->nr - 1) / uk->nr * uk->nr;
+        if (best == NULL || padded < best_padded || (padded == best_padded && uk->nr > best->nr)) {
+            best = uk;
+            best_padded = padded;
+        }
+    }
+    return best;
+}

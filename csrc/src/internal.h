@@ -12,16 +12,10 @@
 /* Alignment of every buffer the library allocates: a cache line, and an AVX-512 vector. */
 #define PYD_ALIGNMENT 64
 
-/* The kernels one model uses, picked at load time. */
-typedef struct pyd_kernel_table {
-    const char *isa;        /* "scalar", ... */
-    pyd_gemm_fn gemm;
-} pyd_kernel_table;
-
 typedef struct pyd_conv_layer {
     int32_t in_channels, out_channels;
-    float *weights;         /* packed [(ky, kx, ci)][cout], inside the model's arena */
-    float *bias;
+    const pyd_gemm_ukernel *ukernel;  /* chosen at load for this layer's width and the ISA */
+    float *packed;          /* weights and bias packed for ukernel (pyd_conv3x3_pack), in the arena */
 } pyd_conv_layer;
 
 typedef struct pyd_deconv_layer {
@@ -33,7 +27,7 @@ typedef struct pyd_deconv_layer {
 struct pydnet_model {
     pydnet_info info;
     int32_t threads;
-    const pyd_kernel_table *kernels;
+    int32_t isa;            /* a pydnet_isa, resolved (never AUTO) */
     pyd_conv_layer encoder[PYDNET_MAX_LEVELS][2];      /* conv{i}a (stride 2), conv{i}b */
     pyd_conv_layer decoder[PYDNET_MAX_LEVELS][4];      /* L{k}.estimator.disp3..disp6 */
     pyd_deconv_layer upsampler[PYDNET_MAX_LEVELS];     /* L{k}.upsampler, k >= 2 */
@@ -61,9 +55,11 @@ pydnet_status pyd_parse_model(const uint8_t *data, size_t size, pydnet_model *mo
                               pydnet_error *error);
 
 /* Output size and leading pad of a 3x3 convolution under a padding convention. */
+/* The best ISA this CPU supports, and the micro-kernel of an ISA for a layer width (dispatch.c). */
+int32_t pyd_best_isa(void);
+const pyd_gemm_ukernel *pyd_select_gemm(int32_t isa, int32_t out_channels);
+
 void pyd_conv3x3_geometry(int32_t in, int32_t stride, int32_t padding, int32_t *out,
                           int32_t *pad_before);
-
-const pyd_kernel_table *pyd_select_kernels(void);
 
 #endif /* PYD_INTERNAL_H */

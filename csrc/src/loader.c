@@ -148,9 +148,8 @@ static uint64_t element_count(const expected_tensor *t) {
     return n;
 }
 
-/* Floats the packed copy of a tensor takes in the arena, rounded up to keep each aligned. */
-static size_t packed_floats(const expected_tensor *t) {
-    const size_t n = (size_t)element_count(t);
+/* Floats a packed layer takes in the arena, rounded up to keep each layer 64-byte aligned. */
+static size_t align_floats(size_t n) {
     const size_t per_line = PYD_ALIGNMENT / sizeof(float);
     return (n + per_line - 1) / per_line * per_line;
 }
@@ -329,14 +328,22 @@ static pydnet_status read_values(const expected_tensor *t, float *dst, pydnet_er
     return PYDNET_OK;
 }
 
+/* Packs every layer (a weight tensor and its bias, adjacent in the list) into one arena. */
 static pydnet_status pack_tensors(pydnet_model *m, expected_tensor *list, size_t count,
                                   pydnet_error *error) {
     size_t arena_floats = 0, scratch_floats = 0;
-    for (size_t i = 0; i < count; i++) {
-        arena_floats += packed_floats(&list[i]);
-        if (element_count(&list[i]) > scratch_floats) {
-            scratch_floats = (size_t)element_count(&list[i]);
+    for (size_t i = 0; i + 1 < count; i += 2) {
+        const expected_tensor *w = &list[i];
+        if (w->kind == CONV_WEIGHT) {
+            w->conv->ukernel = pyd_select_gemm(m->isa, w->conv->out_channels);
+            arena_floats += align_floats(pyd_conv3x3_packed_floats(
+                w->conv->in_channels, w->conv->out_channels, w->conv->ukernel->nr));
+        } else {
+            arena_floats += align_floats((size_t)element_count(w)) +
+                            align_floats((size_t)element_count(&list[i + 1]));
         }
+        const size_t both = (size_t)(element_count(w) + element_count(&list[i + 1]));
+        scratch_floats = both > scratch_floats ? both : scratch_floats;
     }
     m->arena = pyd_aligned_alloc(arena_floats * sizeof(float));
     float *scratch = malloc(scratch_floats * sizeof(float));
@@ -348,32 +355,31 @@ static pydnet_status pack_tensors(pydnet_model *m, expected_tensor *list, size_t
     }
     float *next = m->arena;
     pydnet_status status = PYDNET_OK;
-    for (size_t i = 0; i < count && status == PYDNET_OK; i++) {
-        expected_tensor *t = &list[i];
-        status = read_values(t, scratch, error);
+    for (size_t i = 0; i + 1 < count; i += 2) {
+        const expected_tensor *w = &list[i], *b = &list[i + 1];
+        float *bias = scratch + element_count(w);
+        status = read_values(w, scratch, error);
+        if (status == PYDNET_OK) {
+            status = read_values(b, bias, error);
+        }
         if (status != PYDNET_OK) {
             break;
         }
-        switch (t->kind) {
-        case CONV_WEIGHT:
-            pyd_conv3x3_pack_weights(t->conv->in_channels, t->conv->out_channels, scratch, next);
-            t->conv->weights = next;
-            break;
-        case CONV_BIAS:
-            memcpy(next, scratch, (size_t)element_count(t) * sizeof(float));
-            t->conv->bias = next;
-            break;
-        case DECONV_WEIGHT:
-            pyd_deconv2x2_pack_weights(t->deconv->in_channels, t->deconv->out_channels, scratch,
-                                       next);
-            t->deconv->weights = next;
-            break;
-        case DECONV_BIAS:
-            memcpy(next, scratch, (size_t)element_count(t) * sizeof(float));
-            t->deconv->bias = next;
-            break;
+        if (w->kind == CONV_WEIGHT) {
+            pyd_conv_layer *c = w->conv;
+            pyd_conv3x3_pack(c->in_channels, c->out_channels, c->ukernel->nr, scratch, bias, next);
+            c->packed = next;
+            next += align_floats(
+                pyd_conv3x3_packed_floats(c->in_channels, c->out_channels, c->ukernel->nr));
+        } else {
+            pyd_deconv_layer *d = w->deconv;
+            pyd_deconv2x2_pack_weights(d->in_channels, d->out_channels, scratch, next);
+            d->weights = next;
+            next += align_floats((size_t)element_count(w));
+            memcpy(next, bias, (size_t)element_count(b) * sizeof(float));
+            d->bias = next;
+            next += align_floats((size_t)element_count(b));
         }
-        next += packed_floats(t);
     }
     free(scratch);
     return status;

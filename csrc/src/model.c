@@ -3,6 +3,7 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <time.h>
 
 #include "internal.h"
 
@@ -67,6 +68,7 @@ void pyd_aligned_free(void *pointer) { free(pointer); }
 void pydnet_options_init(pydnet_options *options) {
     if (options != NULL) {
         options->threads = 0;
+        options->isa = PYDNET_ISA_AUTO;
     }
 }
 
@@ -106,7 +108,20 @@ pydnet_status pydnet_load_from_memory(const void *data, size_t size, const pydne
 #else
     m->threads = 1; /* built without OpenMP: one thread whatever was asked */
 #endif
-    m->kernels = pyd_select_kernels();
+    if (opts.isa == PYDNET_ISA_AUTO) {
+        m->isa = pyd_best_isa();
+    } else if (opts.isa < PYDNET_ISA_SCALAR || opts.isa > PYDNET_ISA_NEON) {
+        pydnet_free(m);
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                             "isa is %d; use a pydnet_isa value", (int)opts.isa);
+    } else if (!pyd_isa_supported(opts.isa) || pyd_select_gemm(opts.isa, 1) == NULL) {
+        pydnet_free(m);
+        return pyd_set_error(error, PYDNET_ERROR_UNSUPPORTED,
+                             "this CPU or build cannot run %s kernels (the best here is %s)",
+                             pydnet_isa_name(opts.isa), pydnet_isa_name(pyd_best_isa()));
+    } else {
+        m->isa = opts.isa;
+    }
     const pydnet_status status = pyd_parse_model(data, size, m, error);
     if (status != PYDNET_OK) {
         pydnet_free(m);
@@ -173,6 +188,8 @@ pydnet_status pydnet_get_info(const pydnet_model *model, pydnet_info *info) {
 
 int32_t pydnet_get_threads(const pydnet_model *model) { return model != NULL ? model->threads : 0; }
 
+int32_t pydnet_get_isa(const pydnet_model *model) { return model != NULL ? model->isa : 0; }
+
 /* ---------------------------------------------------------------- workspaces */
 
 pydnet_status pydnet_workspace_create(const pydnet_model *model, pydnet_workspace **workspace,
@@ -231,6 +248,10 @@ static size_t align_up(size_t n) { return (n + PYD_ALIGNMENT - 1) / PYD_ALIGNMEN
 
 static size_t max_size(size_t a, size_t b) { return a > b ? a : b; }
 
+static size_t conv_scratch(const pyd_conv_layer *c) {
+    return pyd_conv3x3_scratch_floats(c->in_channels, c->ukernel->mr);
+}
+
 static void make_plan(const pydnet_model *m, int32_t height, int32_t width, int32_t level,
                       plan *p) {
     const pydnet_info *d = &m->info;
@@ -245,51 +266,74 @@ static void make_plan(const pydnet_model *m, int32_t height, int32_t width, int3
         p->concat[i] = at;
         at += align_up(pixels * (size_t)p->concat_stride[i] * sizeof(float));
         temp_floats = max_size(temp_floats, pixels * (size_t)c);
-        scratch = max_size(scratch, 9u * (size_t)(i == 1 ? 3 : d->encoder_channels[i - 2]));
-        scratch = max_size(scratch, 9u * (size_t)c);
+        scratch = max_size(scratch, conv_scratch(&m->encoder[i - 1][0]));
+        scratch = max_size(scratch, conv_scratch(&m->encoder[i - 1][1]));
         if (i >= level) {
             for (int j = 0; j < 4; j++) {
                 temp_floats = max_size(temp_floats, pixels * (size_t)d->decoder_channels[j]);
-                scratch = max_size(scratch, 9u * (size_t)m->decoder[i - 1][j].in_channels);
+                scratch = max_size(scratch, conv_scratch(&m->decoder[i - 1][j]));
             }
         }
     }
-    p->scratch_per_thread = scratch * PYD_IM2COL_PANEL_PIXELS;
+    p->scratch_per_thread = align_up(scratch * sizeof(float)) / sizeof(float);
     for (int t = 0; t < 2; t++) {
         p->temp[t] = at;
         at += align_up(temp_floats * sizeof(float));
     }
     p->scratch = at;
-    at += align_up(p->scratch_per_thread * (size_t)m->threads * sizeof(float));
+    at += p->scratch_per_thread * (size_t)m->threads * sizeof(float);
     p->head = at;
     at += align_up((size_t)(height >> level) * (size_t)(width >> level) * sizeof(float));
     p->total = at;
 }
 
+/* What one finished layer reports to an observer. */
+typedef struct layer_event {
+    const char *name;
+    const char *kernel;
+    int32_t height, width, channels, pixel_stride;
+    const float *data;
+    int64_t macs;
+} layer_event;
+
+/* Called by thread 0 after the barrier that ends each layer. `sync`: the others wait for it to
+ * return (a hook that reads the data needs that; a timer does not). */
+typedef struct observer {
+    void (*on_layer)(void *state, const layer_event *event);
+    void *state;
+    int sync;
+} observer;
+
 typedef struct run_context {
     const pydnet_model *model;
     uint8_t *base;
     const plan *plan;
-    pydnet_layer_hook hook;
-    void *user_data;
+    const observer *observer;
 } run_context;
 
 static float *buffer_at(const run_context *rc, size_t offset) {
     return (float *)(void *)(rc->base + offset);
 }
 
-static void report(const run_context *rc, const char *name, int32_t height, int32_t width,
-                   int32_t channels, int32_t stride, const float *data) {
-    if (rc->hook != NULL) {
-        const pydnet_tensor_view view = {name, height, width, channels, stride, data};
-        rc->hook(rc->user_data, &view);
+/* The end of a layer: every thread waits for every other, then the observer sees the result. */
+static void end_layer(const run_context *rc, int thread, const layer_event *event) {
+#pragma omp barrier
+    const observer *o = rc->observer;
+    if (o != NULL) {
+        if (thread == 0) {
+            o->on_layer(o->state, event);
+        }
+        if (o->sync) {
+#pragma omp barrier
+        }
     }
 }
 
-/* One 3x3 convolution layer of the model, reading `in` and writing channels [0, cout) of `out`. */
-static void run_conv(const run_context *rc, const pyd_conv_layer *layer, const float *in,
-                     int32_t in_h, int32_t in_w, int32_t in_stride, int32_t stride, float *out,
-                     int32_t out_stride, int32_t activation, const char *name) {
+/* One 3x3 convolution layer, run by every thread of the team on its share. */
+static void run_conv(const run_context *rc, int thread, int threads, const pyd_conv_layer *layer,
+                     const float *in, int32_t in_h, int32_t in_w, int32_t in_stride,
+                     int32_t stride, float *out, int32_t out_stride, int32_t activation,
+                     const char *name) {
     const pydnet_model *m = rc->model;
     pyd_conv3x3_shape s;
     s.in_height = in_h;
@@ -303,13 +347,24 @@ static void run_conv(const run_context *rc, const pyd_conv_layer *layer, const f
     s.stride = stride;
     s.activation = activation;
     s.alpha = m->info.leaky_alpha;
-    pyd_conv3x3_im2col_gemm(&s, in, layer->weights, layer->bias, out,
-                            buffer_at(rc, rc->plan->scratch), m->threads, m->kernels->gemm);
-    report(rc, name, s.out_height, s.out_width, s.out_channels, out_stride, out);
+    float *scratch = buffer_at(rc, rc->plan->scratch) + rc->plan->scratch_per_thread * (size_t)thread;
+    pyd_conv3x3_worker(&s, layer->ukernel, in, layer->packed, out, scratch, thread, threads);
+    const layer_event e = {name,
+                           layer->ukernel->name,
+                           s.out_height,
+                           s.out_width,
+                           s.out_channels,
+                           out_stride,
+                           out,
+                           (int64_t)s.out_height * s.out_width * 9 * s.in_channels * s.out_channels};
+    end_layer(rc, thread, &e);
 }
 
+/* The whole forward pass, run by every thread of one OpenMP team: one fork per inference and a
+ * barrier between layers, instead of a fork and join per layer. */
 static void forward(const run_context *rc, const float *image, int32_t height, int32_t width,
-                    int32_t level) {
+                    int32_t level, float *disparity, int32_t out_height, int32_t out_width) {
+    const int thread = PYD_THREAD_ID(), threads = PYD_TEAM_SIZE();
     const pydnet_model *m = rc->model;
     const pydnet_info *d = &m->info;
     const plan *p = rc->plan;
@@ -324,11 +379,12 @@ static void forward(const run_context *rc, const float *image, int32_t height, i
         const int32_t h = height >> i, w = width >> i;
         float *features = buffer_at(rc, p->concat[i]);
         snprintf(name, sizeof name, "pyramid.conv%da", (int)i);
-        run_conv(rc, &m->encoder[i - 1][0], in, h * 2, w * 2, in_stride, 2, temp0,
+        run_conv(rc, thread, threads, &m->encoder[i - 1][0], in, h * 2, w * 2, in_stride, 2, temp0,
                  d->encoder_channels[i - 1], PYD_ACTIVATION_LEAKY_RELU, name);
         snprintf(name, sizeof name, "pyramid.conv%db", (int)i);
-        run_conv(rc, &m->encoder[i - 1][1], temp0, h, w, d->encoder_channels[i - 1], 1, features,
-                 p->concat_stride[i], PYD_ACTIVATION_LEAKY_RELU, name);
+        run_conv(rc, thread, threads, &m->encoder[i - 1][1], temp0, h, w,
+                 d->encoder_channels[i - 1], 1, features, p->concat_stride[i],
+                 PYD_ACTIVATION_LEAKY_RELU, name);
         in = features;
         in_stride = p->concat_stride[i];
     }
@@ -342,7 +398,7 @@ static void forward(const run_context *rc, const float *image, int32_t height, i
         for (int j = 0; j < 4; j++) {
             float *dst = (j % 2 == 0) ? temp0 : temp1;
             snprintf(name, sizeof name, "L%d.estimator.disp%d", (int)k, j + 3);
-            run_conv(rc, &m->decoder[k - 1][j], src, h, w, src_stride, 1, dst,
+            run_conv(rc, thread, threads, &m->decoder[k - 1][j], src, h, w, src_stride, 1, dst,
                      d->decoder_channels[j],
                      j < 3 ? PYD_ACTIVATION_LEAKY_RELU : PYD_ACTIVATION_NONE, name);
             src = dst;
@@ -352,13 +408,29 @@ static void forward(const run_context *rc, const float *image, int32_t height, i
             const int32_t below = k - 1;
             float *up = buffer_at(rc, p->concat[below]) + d->encoder_channels[below - 1];
             const pyd_deconv_layer *u = &m->upsampler[k - 1];
-            pyd_deconv2x2s2(h, w, u->in_channels, d->decoder_channels[3], temp1, u->weights, u->bias,
-                            u->out_channels, p->concat_stride[below], up,
-                            PYD_ACTIVATION_LEAKY_RELU, d->leaky_alpha, m->threads);
+            pyd_deconv2x2s2_worker(h, w, u->in_channels, d->decoder_channels[3], temp1, u->weights,
+                                   u->bias, u->out_channels, p->concat_stride[below], up,
+                                   PYD_ACTIVATION_LEAKY_RELU, d->leaky_alpha, thread, threads);
             snprintf(name, sizeof name, "L%d.upsampler", (int)k);
-            report(rc, name, 2 * h, 2 * w, u->out_channels, p->concat_stride[below], up);
+            const layer_event e = {name, "deconv2x2s2 scalar", 2 * h, 2 * w, u->out_channels,
+                                   p->concat_stride[below], up,
+                                   (int64_t)h * w * 4 * u->in_channels * u->out_channels};
+            end_layer(rc, thread, &e);
         }
     }
+
+    /* Head on channel 0 of the level's disp6 output (in temp1), then the resize to the output. */
+    const int32_t h = height >> level, w = width >> level;
+    float *head = buffer_at(rc, p->head);
+    pyd_sigmoid_head_worker(temp1, h, w, d->decoder_channels[3], d->output_scale, head, thread,
+                            threads);
+    snprintf(name, sizeof name, "L%d.disparity", (int)level);
+    const layer_event e = {name, "sigmoid head", h, w, 1, 1, head, 0};
+    end_layer(rc, thread, &e);
+    pyd_resize_bilinear_worker(head, h, w, 1, disparity, out_height, out_width, d->resize, thread,
+                               threads);
+    const layer_event r = {"resize", "bilinear resize", out_height, out_width, 1, 1, disparity, 0};
+    end_layer(rc, thread, &r);
 }
 
 static pydnet_status check_infer_args(const pydnet_model *model, const pydnet_workspace *ws,
@@ -403,11 +475,11 @@ static pydnet_status check_infer_args(const pydnet_model *model, const pydnet_wo
     return PYDNET_OK;
 }
 
-pydnet_status pydnet_infer_with_hook(const pydnet_model *model, pydnet_workspace *workspace,
-                                     const float *image, int32_t height, int32_t width,
-                                     int32_t level, float *disparity, int32_t out_height,
-                                     int32_t out_width, pydnet_layer_hook hook, void *user_data,
-                                     pydnet_error *error) {
+/* Checks the arguments, grows the workspace if needed and runs the forward pass. */
+static pydnet_status run(const pydnet_model *model, pydnet_workspace *workspace,
+                         const float *image, int32_t height, int32_t width, int32_t level,
+                         float *disparity, int32_t out_height, int32_t out_width,
+                         const observer *obs, pydnet_error *error) {
     pydnet_status status = check_infer_args(model, workspace, image, height, width, level,
                                             disparity, out_height, out_width, error);
     if (status != PYDNET_OK) {
@@ -425,28 +497,159 @@ pydnet_status pydnet_infer_with_hook(const pydnet_model *model, pydnet_workspace
         workspace->buffer = grown;
         workspace->capacity = p.total;
     }
-    const run_context rc = {model, workspace->buffer, &p, hook, user_data};
-    forward(&rc, image, height, width, level);
-
-    /* Head on channel 0 of the level's disp6 output (in temp1), then the resize to the output. */
-    const int32_t h = height >> level, w = width >> level;
-    float *head = buffer_at(&rc, p.head);
-    pyd_sigmoid_head(buffer_at(&rc, p.temp[1]), h, w, model->info.decoder_channels[3],
-                     model->info.output_scale, head, model->threads);
-    char name[32];
-    snprintf(name, sizeof name, "L%d.disparity", (int)level);
-    report(&rc, name, h, w, 1, 1, head);
-    pyd_resize_bilinear(head, h, w, 1, disparity, out_height, out_width, model->info.resize,
-                        model->threads);
+    const run_context rc = {model, workspace->buffer, &p, obs};
+#pragma omp parallel num_threads(model->threads)
+    forward(&rc, image, height, width, level, disparity, out_height, out_width);
     return set_ok(error);
+}
+
+typedef struct hook_state {
+    pydnet_layer_hook hook;
+    void *user_data;
+} hook_state;
+
+static void call_hook(void *state, const layer_event *e) {
+    const hook_state *h = state;
+    if (strcmp(e->name, "resize") == 0) {
+        return; /* the output itself, not a layer of the network */
+    }
+    const pydnet_tensor_view view = {e->name, e->height, e->width, e->channels, e->pixel_stride,
+                                     e->data};
+    h->hook(h->user_data, &view);
+}
+
+pydnet_status pydnet_infer_with_hook(const pydnet_model *model, pydnet_workspace *workspace,
+                                     const float *image, int32_t height, int32_t width,
+                                     int32_t level, float *disparity, int32_t out_height,
+                                     int32_t out_width, pydnet_layer_hook hook, void *user_data,
+                                     pydnet_error *error) {
+    hook_state state = {hook, user_data};
+    const observer obs = {call_hook, &state, 1};
+    return run(model, workspace, image, height, width, level, disparity, out_height, out_width,
+               hook != NULL ? &obs : NULL, error);
 }
 
 pydnet_status pydnet_infer(const pydnet_model *model, pydnet_workspace *workspace,
                            const float *image, int32_t height, int32_t width, int32_t level,
                            float *disparity, int32_t out_height, int32_t out_width,
                            pydnet_error *error) {
-    return pydnet_infer_with_hook(model, workspace, image, height, width, level, disparity,
-                                  out_height, out_width, NULL, NULL, error);
+    return run(model, workspace, image, height, width, level, disparity, out_height, out_width,
+               NULL, error);
+}
+
+/* ---------------------------------------------------------------- profiling */
+
+static double now_seconds(void) {
+#ifdef _OPENMP
+    return omp_get_wtime();
+#else
+    struct timespec ts;
+    timespec_get(&ts, TIME_UTC);
+    return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+#endif
+}
+
+typedef struct profile_state {
+    pydnet_layer_profile *rows;     /* one run's layers */
+    double *times;                  /* [repeat][layer] seconds */
+    int32_t layer, layers, repeat;
+    double last;
+} profile_state;
+
+static void record_layer(void *state, const layer_event *e) {
+    profile_state *ps = state;
+    const double t = now_seconds();
+    if (ps->layer < ps->layers) {
+        ps->times[(size_t)ps->repeat * (size_t)ps->layers + (size_t)ps->layer] = t - ps->last;
+        if (ps->repeat == 0) {
+            pydnet_layer_profile *row = &ps->rows[ps->layer];
+            snprintf(row->name, sizeof row->name, "%s", e->name);
+            snprintf(row->kernel, sizeof row->kernel, "%s", e->kernel);
+            row->height = e->height;
+            row->width = e->width;
+            row->channels = e->channels;
+            row->macs = e->macs;
+        }
+    }
+    ps->layer++;
+    ps->last = t;
+}
+
+static int compare_doubles(const void *a, const void *b) {
+    const double x = *(const double *)a, y = *(const double *)b;
+    return (x > y) - (x < y);
+}
+
+static double median(double *values, size_t n) {
+    qsort(values, n, sizeof *values, compare_doubles);
+    return n % 2 ? values[n / 2] : 0.5 * (values[n / 2 - 1] + values[n / 2]);
+}
+
+pydnet_status pydnet_profile(const pydnet_model *model, pydnet_workspace *workspace,
+                             const float *image, int32_t height, int32_t width, int32_t level,
+                             int32_t repeats, pydnet_layer_profile *rows, int32_t max_rows,
+                             int32_t *row_count, double *total_median_ms, pydnet_error *error) {
+    if (rows == NULL || row_count == NULL || total_median_ms == NULL || max_rows < 0 ||
+        repeats < 1 || repeats > 100000) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                             "rows, row_count and total_median_ms must not be NULL, max_rows >= 0 "
+                             "and repeats 1..100000");
+    }
+    /* Layers of one pass: 12 per level of the encoder, 4 per decoder, the upsamplers, the head
+     * and the resize. */
+    const int32_t levels = model != NULL ? model->info.num_levels : 0;
+    const int32_t layers = 2 * levels + 5 * (levels - level + 1) - 1 + 2;
+    const size_t out_floats = (size_t)(height > 0 ? height : 1) * (size_t)(width > 0 ? width : 1);
+    float *out = malloc(out_floats * sizeof(float));
+    double *times = malloc(((size_t)repeats * (size_t)(layers > 0 ? layers : 1) + (size_t)repeats) *
+                           sizeof(double));
+    pydnet_layer_profile *all = calloc((size_t)(layers > 0 ? layers : 1), sizeof *all);
+    if (out == NULL || times == NULL || all == NULL) {
+        free(out);
+        free(times);
+        free(all);
+        return pyd_set_error(error, PYDNET_ERROR_OUT_OF_MEMORY, "out of memory");
+    }
+    profile_state ps = {all, times, 0, layers, 0, 0.0};
+    const observer obs = {record_layer, &ps, 0};
+    /* One warm-up pass grows the workspace and the caches. */
+    pydnet_status status =
+        run(model, workspace, image, height, width, level, out, height, width, NULL, error);
+    for (int32_t r = 0; r < repeats && status == PYDNET_OK; r++) {
+        ps.repeat = r;
+        ps.layer = 0;
+        ps.last = now_seconds();
+        status = run(model, workspace, image, height, width, level, out, height, width, &obs, error);
+    }
+    double *whole = times + (size_t)repeats * (size_t)layers;
+    for (int32_t r = 0; r < repeats && status == PYDNET_OK; r++) {
+        const double t0 = now_seconds();
+        status = run(model, workspace, image, height, width, level, out, height, width, NULL, error);
+        whole[r] = now_seconds() - t0;
+    }
+    if (status == PYDNET_OK) {
+        double *column = malloc((size_t)repeats * sizeof(double));
+        if (column == NULL) {
+            status = pyd_set_error(error, PYDNET_ERROR_OUT_OF_MEMORY, "out of memory");
+        } else {
+            for (int32_t l = 0; l < layers; l++) {
+                for (int32_t r = 0; r < repeats; r++) {
+                    column[r] = times[(size_t)r * (size_t)layers + (size_t)l];
+                }
+                all[l].median_ms = 1e3 * median(column, (size_t)repeats);
+                if (l < max_rows) {
+                    rows[l] = all[l];
+                }
+            }
+            free(column);
+            *row_count = layers;
+            *total_median_ms = 1e3 * median(whole, (size_t)repeats);
+        }
+    }
+    free(out);
+    free(times);
+    free(all);
+    return status == PYDNET_OK ? set_ok(error) : status;
 }
 
 pydnet_status pydnet_resize_image(const float *src, int32_t src_height, int32_t src_width,

@@ -1,0 +1,84 @@
+/* AVX-512F GEMM micro-kernels. Compiled with -mavx512f (and FMA) alone, called only when the CPU
+ * and the OS support AVX-512 state (dispatch.c).
+ *  14x32: 28 zmm accumulators, 2 weight vectors and 14 broadcasts per step of k, the tile that
+ *         measured 90% of peak here (../shared/notes/conv3x3.md).
+ *  28x16: for layers of 16 or fewer output channels (8 and 16 in PyD-Net). */
+#include <immintrin.h>
+
+#include "kernels.h"
+
+static inline __m512 leaky(__m512 x, __m512 alpha) { return _mm512_max_ps(x, _mm512_mul_ps(x, alpha)); }
+
+/* Mask of the first n of 16 lanes. */
+static inline __mmask16 lanes(size_t n) {
+    return n >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << n) - 1u);
+}
+
+#define ROWS14(X) X(0) X(1) X(2) X(3) X(4) X(5) X(6) X(7) X(8) X(9) X(10) X(11) X(12) X(13)
+
+void pyd_f32_gemm_ukernel_14x32__avx512(size_t mr, size_t nr, size_t k, const float *a,
+                                        size_t lda, const float *b, const float *bias, float *c,
+                                        size_t ldc, int32_t activation, float alpha) {
+    const __m512 bias0 = _mm512_load_ps(bias), bias1 = _mm512_load_ps(bias + 16);
+#define DECLARE(i)                                                                                \
+    __m512 c##i##0 = bias0, c##i##1 = bias1;                                                      \
+    const float *a##i = a + (i) * lda;
+    ROWS14(DECLARE)
+#undef DECLARE
+    for (size_t p = 0; p < k; p++) {
+        const __m512 b0 = _mm512_load_ps(b), b1 = _mm512_load_ps(b + 16);
+        b += 32;
+#define STEP(i)                                                                                   \
+    {                                                                                             \
+        const __m512 av = _mm512_set1_ps(a##i[p]);                                                \
+        c##i##0 = _mm512_fmadd_ps(av, b0, c##i##0);                                               \
+        c##i##1 = _mm512_fmadd_ps(av, b1, c##i##1);                                               \
+    }
+        ROWS14(STEP)
+#undef STEP
+    }
+    const __m512 va = _mm512_set1_ps(alpha);
+    const int act = activation == PYD_ACTIVATION_LEAKY_RELU;
+    const __mmask16 m0 = lanes(nr), m1 = nr > 16 ? lanes(nr - 16) : 0;
+#define STORE(i)                                                                                  \
+    if ((i) < mr) {                                                                               \
+        if (act) {                                                                                \
+            c##i##0 = leaky(c##i##0, va);                                                         \
+            c##i##1 = leaky(c##i##1, va);                                                         \
+        }                                                                                         \
+        _mm512_mask_storeu_ps(c + (i) * ldc, m0, c##i##0);                                        \
+        _mm512_mask_storeu_ps(c + (i) * ldc + 16, m1, c##i##1);                                   \
+    }
+    ROWS14(STORE)
+#undef STORE
+}
+
+#define ROWS28(X)                                                                                 \
+    X(0) X(1) X(2) X(3) X(4) X(5) X(6) X(7) X(8) X(9) X(10) X(11) X(12) X(13) X(14) X(15) X(16)   \
+    X(17) X(18) X(19) X(20) X(21) X(22) X(23) X(24) X(25) X(26) X(27)
+
+void pyd_f32_gemm_ukernel_28x16__avx512(size_t mr, size_t nr, size_t k, const float *a,
+                                        size_t lda, const float *b, const float *bias, float *c,
+                                        size_t ldc, int32_t activation, float alpha) {
+    const __m512 bias0 = _mm512_load_ps(bias);
+#define DECLARE(i) __m512 c##i = bias0;
+    ROWS28(DECLARE)
+#undef DECLARE
+    for (size_t p = 0; p < k; p++) {
+        const __m512 b0 = _mm512_load_ps(b);
+        b += 16;
+        const float *ap = a + p;
+#define STEP(i) c##i = _mm512_fmadd_ps(_mm512_set1_ps(ap[(i) * lda]), b0, c##i);
+        ROWS28(STEP)
+#undef STEP
+    }
+    const __m512 va = _mm512_set1_ps(alpha);
+    const int act = activation == PYD_ACTIVATION_LEAKY_RELU;
+    const __mmask16 m0 = lanes(nr);
+#define STORE(i)                                                                                  \
+    if ((i) < mr) {                                                                               \
+        _mm512_mask_storeu_ps(c + (i) * ldc, m0, act ? leaky(c##i, va) : c##i);                   \
+    }
+    ROWS28(STORE)
+#undef STORE
+}

@@ -1,0 +1,16 @@
+# The C library's sources, relative to csrc/. Read by csrc's Makefile and by the Python build
+# (engine/_build_ffi.py), so both compile the same files with the same per-file flags.
+
+PYDNET_SOURCES = src/model.c src/loader.c src/dispatch.c \
+	kernels/conv3x3_im2col.c kernels/gemm_scalar.c kernels/deconv2x2_scalar.c \
+	kernels/resize_scalar.c kernels/head_scalar.c
+
+# ISA-specific kernels: compiled only for their architecture, each with its own flags only, and
+# called only when the CPU supports them (src/dispatch.c). Never -march=native.
+PYDNET_SOURCES_X86_64 = kernels/gemm_avx2.c kernels/gemm_avx512.c
+PYDNET_SOURCES_AARCH64 = kernels/gemm_neon.c
+
+PYDNET_FLAGS_gemm_avx2 = -mavx2 -mfma
+PYDNET_FLAGS_gemm_avx512 = -mavx512f -mfma
+
+PYDNET_CFLAGS = -std=c11 -O3 -fopenmp -fvisibility=hidden

@@ -1,0 +1,84 @@
+#!/usr/bin/env python3
+"""Per-layer profile of the engine, timed by the C library itself.
+
+    python tools/profile.py weights.bin [--threads 2] [--level 1] [--size 256x512] [--repeats 30]
+
+Runs the network `repeats` times and prints one row per layer in execution order: name, kernel
+(algorithm and micro-kernel), output shape, multiply-accumulates, median ms, GFLOP/s and share of
+the total; then the median time of whole inferences, measured separately, against the sum of the
+rows. Layer times run from the barrier that ends the previous layer to the one that ends this one,
+so they include load imbalance between threads. $PYDNET_ISA forces an ISA.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import warnings
+
+import numpy as np
+
+
+def _parse_size(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size must be HxW, got {text!r}") from None
+    return h, w
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("weights", help="weights.bin")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--level", type=int, default=1)
+    parser.add_argument("--size", type=_parse_size, default=(256, 512), help="HxW (256x512)")
+    parser.add_argument("--repeats", type=int, default=30)
+    args = parser.parse_args(argv)
+
+    import pydnet_engine
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", pydnet_engine.UntrainedModelWarning)
+            model = pydnet_engine.load(args.weights, threads=args.threads)
+        rng = np.random.default_rng(0)
+        x = model.prepare((rng.random((*args.size, 3)) * 255).astype(np.uint8), size=args.size)
+        result = model.profile(x, args.level, args.repeats)
+    except pydnet_engine.PyDNetError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    layers = result["layers"]
+    total_rows = sum(r["median_ms"] for r in layers)
+    h, w = args.size
+    print(
+        f"{args.weights}: level {args.level}, {h}x{w}, {model.threads} threads, isa {model.isa}, "
+        f"median of {args.repeats}"
+    )
+    print(
+        f"{'layer':22s} {'kernel':40s} {'output':>14s} {'MMAC':>8s} {'ms':>8s} "
+        f"{'GFLOP/s':>8s} {'share':>6s}"
+    )
+    for r in layers:
+        oh, ow, oc = r["shape"]
+        ms = r["median_ms"]
+        gflops = 2 * r["macs"] / (ms * 1e6) if ms > 0 and r["macs"] else 0.0
+        print(
+            f"{r['name']:22s} {r['kernel']:40s} {f'{oh}x{ow}x{oc}':>14s} "
+            f"{r['macs'] / 1e6:8.1f} {ms:8.3f} {gflops:8.1f} {100 * ms / total_rows:5.1f}%"
+        )
+    macs = sum(r["macs"] for r in layers)
+    print(
+        f"{'sum of rows':22s} {'':40s} {'':>14s} {macs / 1e6:8.1f} {total_rows:8.3f} "
+        f"{2 * macs / (total_rows * 1e6):8.1f}"
+    )
+    print(
+        f"whole network, median of {args.repeats} separate inferences: {result['total_ms']:.3f} ms "
+        f"({2 * macs / (result['total_ms'] * 1e6):.1f} GFLOP/s; rows sum to "
+        f"{100 * total_rows / result['total_ms']:.1f}% of it)"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
