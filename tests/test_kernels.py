@@ -568,37 +568,36 @@ def deconv_ref(x, w, b):
 
 
 def run_deconv(
-    x, w, b, activation, alpha, threads, in_extra=0, in_offset=0, out_extra=0, out_offset=0, lead=0
-):
+    x, w, b, activation, alpha, threads, in_extra=0, in_offset=0, out_extra=0, out_offset=0, lead=0,
+    kernel=None,
+):  # fmt: skip
+    """The transposed convolution through the portable reference (kernel None) or through the
+    model's GEMM path on a micro-kernel (a ConvKernel)."""
     h, wd, cin = x.shape
     cout = w.shape[1]
     in_stride, out_stride = cin + in_extra, cout + out_extra
     inbuf = np.full((h, wd, in_stride), np.nan, dtype=np.float32)
     inbuf[:, :, in_offset : in_offset + cin] = x
     inbuf_before = inbuf.copy()
-    packed = sentinel_buffer(4 * cin * cout)
-    lib.pyd_deconv2x2_pack_weights(
-        cin, cout, fptr(np.ascontiguousarray(w, np.float32)), fptr(packed)
-    )
-    assert not is_sentinel(packed).any()
     tail = 5
     pixels = 4 * h * wd
     outbuf = sentinel_buffer(lead + pixels * out_stride + tail)
-    lib.pyd_deconv2x2s2(
-        h,
-        wd,
-        cin,
-        in_stride,
-        fptr(inbuf, in_offset),
-        fptr(packed),
-        fptr(np.ascontiguousarray(b, np.float32)),
-        cout,
-        out_stride,
-        fptr(outbuf, lead + out_offset),
-        activation,
-        alpha,
-        threads,
-    )
+    wf = np.ascontiguousarray(w, np.float32)
+    bf = np.ascontiguousarray(b, np.float32)
+    if kernel is None:
+        packed = sentinel_buffer(4 * cin * cout)
+        lib.pyd_deconv2x2_pack_weights(cin, cout, fptr(wf), fptr(packed))
+        assert not is_sentinel(packed).any()
+        lib.pyd_deconv2x2s2(
+            h, wd, cin, in_stride, fptr(inbuf, in_offset), fptr(packed), fptr(bf), cout,
+            out_stride, fptr(outbuf, lead + out_offset), activation, alpha, threads,
+        )  # fmt: skip
+    else:
+        status = lib.pyd_deconv2x2s2_run(
+            kernel.index, h, wd, cin, in_stride, fptr(inbuf, in_offset), fptr(wf), fptr(bf), cout,
+            out_stride, fptr(outbuf, lead + out_offset), activation, alpha, threads,
+        )  # fmt: skip
+        assert status == 0
     assert np.array_equal(inbuf.view(np.uint32), inbuf_before.view(np.uint32)), "input modified"
     check_slice_only(outbuf, lead, pixels, out_stride, out_offset, cout, tail)
     body = outbuf[lead : lead + pixels * out_stride].reshape(2 * h, 2 * wd, out_stride)
@@ -617,10 +616,14 @@ DECONV_SIZES = [(1, 1), (1, 5), (2, 3), (7, 9), (16, 17)]
 DECONV_CHANNELS = [(1, 1), (3, 7), (8, 8), (13, 5), (17, 33)]
 
 
+DECONV_KERNELS = [pytest.param(None, id="reference"), *(KERNEL_PARAMS if HAS_UKERNELS else [])]
+
+
+@pytest.mark.parametrize("kernel", DECONV_KERNELS)
 @pytest.mark.parametrize("activation,alpha", ACTIVATIONS, ids=ACT_IDS)
 @pytest.mark.parametrize("cin,cout", DECONV_CHANNELS, ids=[f"c{i}-{o}" for i, o in DECONV_CHANNELS])
 @pytest.mark.parametrize("h,w", DECONV_SIZES, ids=[f"{h}x{w}" for h, w in DECONV_SIZES])
-def test_deconv2x2s2_sweep(h, w, cin, cout, activation, alpha):
+def test_deconv2x2s2_sweep(h, w, cin, cout, activation, alpha, kernel):
     x, wt, b = deconv_case(h * 100 + w * 10 + cin + cout, h, w, cin, cout)
     acc, absacc = deconv_ref(x, wt, b)
     ref = leaky(acc, activation, alpha)
@@ -632,18 +635,19 @@ def test_deconv2x2s2_sweep(h, w, cin, cout, activation, alpha):
     for layout, kw in layouts.items():
         results = []
         for threads in (1, 2):
-            got, whole = run_deconv(x, wt, b, activation, alpha, threads, **kw)
+            got, whole = run_deconv(x, wt, b, activation, alpha, threads, kernel=kernel, **kw)
             assert_close(got, ref, tol, f"deconv {h}x{w}x{cin}->{cout} {layout} t{threads}")
             results.append(whole.view(np.uint32))
         assert np.array_equal(results[0], results[1]), "threads 1 and 2 differ bitwise"
 
 
-def test_deconv2x2s2_concat_slice():
+@pytest.mark.parametrize("kernel", DECONV_KERNELS)
+def test_deconv2x2s2_concat_slice(kernel):
     """The decoder's use: 8 upsampled channels written beside 16 encoder channels of a 24-channel
     concat buffer whose encoder part must survive untouched."""
     x, wt, b = deconv_case(3, 5, 6, 8, 8)
     acc, absacc = deconv_ref(x, wt, b)
-    got, _ = run_deconv(x, wt, b, LEAKY, 0.2, 2, out_extra=16, out_offset=16)
+    got, _ = run_deconv(x, wt, b, LEAKY, 0.2, 2, out_extra=16, out_offset=16, kernel=kernel)
     assert_close(got, leaky(acc, LEAKY, 0.2), dot_tolerance(absacc, 8), "concat slice")
 
 
@@ -1076,6 +1080,7 @@ COVERED = {
     "pyd_gemm_ukernel_nr": "test_isa_queries",
     "pyd_isa_supported": "test_isa_queries",
     "pyd_deconv2x2_pack_weights": "test_deconv2x2_pack_weights_layout",
+    "pyd_deconv2x2s2_run": "test_deconv2x2s2_sweep",
     "pyd_deconv2x2s2": "test_deconv2x2s2_sweep",
     "pyd_resize_bilinear": "test_resize_bilinear",
     "pyd_sigmoid_head": "test_sigmoid_head",

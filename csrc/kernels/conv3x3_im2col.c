@@ -46,14 +46,15 @@ size_t pyd_conv3x3_scratch_floats(int32_t in_channels, uint32_t mr) {
     return tiles_per_panel_max(k, mr) * mr * k;
 }
 
-/* memcpy, without a library call for the short runs of the first layers (3 to 48 floats). */
+/* memcpy, with the short runs of the first layers (three RGB taps: 9 floats; 16 channels: 16 or
+ * 48) as fixed-size copies the compiler inlines as a few vector moves. */
 static inline void copy_floats(float *dst, const float *src, size_t n) {
-    if (n >= 64) {
-        memcpy(dst, src, n * sizeof(float));
-    } else {
-        for (size_t i = 0; i < n; i++) {
-            dst[i] = src[i];
-        }
+    switch (n) {
+    case 3: memcpy(dst, src, 3 * sizeof(float)); break;
+    case 9: memcpy(dst, src, 9 * sizeof(float)); break;
+    case 16: memcpy(dst, src, 16 * sizeof(float)); break;
+    case 48: memcpy(dst, src, 48 * sizeof(float)); break;
+    default: memcpy(dst, src, n * sizeof(float)); break;
     }
 }
 

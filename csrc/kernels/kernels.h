@@ -69,6 +69,14 @@ void pyd_deconv2x2s2(int32_t in_height, int32_t in_width, int32_t in_channels, i
                      int32_t out_channels, int32_t out_stride, float *output, int32_t activation,
                      float alpha, int32_t threads);
 
+/* The model's transposed convolution (a GEMM on micro-kernel `ukernel`), packing the weights
+ * first; returns 0, or -1 if the kernel cannot run here or memory ran out. For tests. */
+int32_t pyd_deconv2x2s2_run(int32_t ukernel, int32_t in_height, int32_t in_width,
+                            int32_t in_channels, int32_t in_stride, const float *input,
+                            const float *weights_iohw, const float *bias, int32_t out_channels,
+                            int32_t out_stride, float *output, int32_t activation, float alpha,
+                            int32_t threads);
+
 /* Bilinear resize of interleaved src (src_height x src_width x channels) into dst, mode a
  * pydnet_resize (0 half-pixel, 1 TF1 legacy). */
 void pyd_resize_bilinear(const float *src, int32_t src_height, int32_t src_width, int32_t channels,
@@ -122,6 +130,19 @@ void pyd_deconv2x2s2_worker(int32_t in_height, int32_t in_width, int32_t in_chan
                             const float *bias, int32_t out_channels, int32_t out_stride,
                             float *output, int32_t activation, float alpha, int thread,
                             int threads);
+/* The transposed convolution as a GEMM on a conv micro-kernel (for N = 4 * cout): weights packed
+ * as ceil(4 cout / nr) blocks of [cin][nr] then the bias per (dy, dx, co); scratch per thread:
+ * pyd_deconv2x2_scratch_floats. The input needs no padding. */
+size_t pyd_deconv2x2_packed_floats(int32_t in_channels, int32_t out_channels, uint32_t nr);
+void pyd_deconv2x2_pack(int32_t in_channels, int32_t out_channels, uint32_t nr,
+                        const float *weights_iohw, const float *bias, float *packed);
+size_t pyd_deconv2x2_scratch_floats(int32_t in_channels, int32_t out_channels, uint32_t mr);
+void pyd_deconv2x2s2_gemm_worker(int32_t in_height, int32_t in_width, int32_t in_channels,
+                                 int32_t in_stride, const float *input,
+                                 const pyd_gemm_ukernel *ukernel, const float *packed,
+                                 int32_t out_channels, int32_t out_stride, float *output,
+                                 int32_t activation, float alpha, float *scratch, int thread,
+                                 int threads);
 void pyd_resize_bilinear_worker(const float *src, int32_t src_height, int32_t src_width,
                                 int32_t channels, float *dst, int32_t dst_height,
                                 int32_t dst_width, int32_t mode, int thread, int threads);

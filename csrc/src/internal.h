@@ -20,8 +20,8 @@ typedef struct pyd_conv_layer {
 
 typedef struct pyd_deconv_layer {
     int32_t in_channels, out_channels;
-    float *weights;         /* packed [ci][(dy, dx, co)] */
-    float *bias;
+    const pyd_gemm_ukernel *ukernel;  /* for N = 4 * out_channels */
+    float *packed;          /* pyd_deconv2x2_pack, in the arena */
 } pyd_deconv_layer;
 
 struct pydnet_model {

@@ -339,8 +339,10 @@ static pydnet_status pack_tensors(pydnet_model *m, expected_tensor *list, size_t
             arena_floats += align_floats(pyd_conv3x3_packed_floats(
                 w->conv->in_channels, w->conv->out_channels, w->conv->ukernel->nr));
         } else {
-            arena_floats += align_floats((size_t)element_count(w)) +
-                            align_floats((size_t)element_count(&list[i + 1]));
+            pyd_deconv_layer *d = w->deconv;
+            d->ukernel = pyd_select_gemm(m->isa, 4 * d->out_channels);
+            arena_floats += align_floats(
+                pyd_deconv2x2_packed_floats(d->in_channels, d->out_channels, d->ukernel->nr));
         }
         const size_t both = (size_t)(element_count(w) + element_count(&list[i + 1]));
         scratch_floats = both > scratch_floats ? both : scratch_floats;
@@ -373,12 +375,11 @@ static pydnet_status pack_tensors(pydnet_model *m, expected_tensor *list, size_t
                 pyd_conv3x3_packed_floats(c->in_channels, c->out_channels, c->ukernel->nr));
         } else {
             pyd_deconv_layer *d = w->deconv;
-            pyd_deconv2x2_pack_weights(d->in_channels, d->out_channels, scratch, next);
-            d->weights = next;
-            next += align_floats((size_t)element_count(w));
-            memcpy(next, bias, (size_t)element_count(b) * sizeof(float));
-            d->bias = next;
-            next += align_floats((size_t)element_count(b));
+            pyd_deconv2x2_pack(d->in_channels, d->out_channels, d->ukernel->nr, scratch, bias,
+                               next);
+            d->packed = next;
+            next += align_floats(
+                pyd_deconv2x2_packed_floats(d->in_channels, d->out_channels, d->ukernel->nr));
         }
     }
     free(scratch);

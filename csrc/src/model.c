@@ -273,6 +273,11 @@ static void make_plan(const pydnet_model *m, int32_t height, int32_t width, int3
                 temp_floats = max_size(temp_floats, pixels * (size_t)d->decoder_channels[j]);
                 scratch = max_size(scratch, conv_scratch(&m->decoder[i - 1][j]));
             }
+            if (i > level) {
+                const pyd_deconv_layer *u = &m->upsampler[i - 1];
+                scratch = max_size(scratch, pyd_deconv2x2_scratch_floats(
+                                                u->in_channels, u->out_channels, u->ukernel->mr));
+            }
         }
     }
     p->scratch_per_thread = align_up(scratch * sizeof(float)) / sizeof(float);
@@ -290,7 +295,8 @@ static void make_plan(const pydnet_model *m, int32_t height, int32_t width, int3
 /* What one finished layer reports to an observer. */
 typedef struct layer_event {
     const char *name;
-    const char *kernel;
+    const char *algorithm;
+    const pyd_gemm_ukernel *ukernel;    /* NULL for layers that use none */
     int32_t height, width, channels, pixel_stride;
     const float *data;
     int64_t macs;
@@ -350,7 +356,8 @@ static void run_conv(const run_context *rc, int thread, int threads, const pyd_c
     float *scratch = buffer_at(rc, rc->plan->scratch) + rc->plan->scratch_per_thread * (size_t)thread;
     pyd_conv3x3_worker(&s, layer->ukernel, in, layer->packed, out, scratch, thread, threads);
     const layer_event e = {name,
-                           layer->ukernel->name,
+                           "im2col",
+                           layer->ukernel,
                            s.out_height,
                            s.out_width,
                            s.out_channels,
@@ -408,11 +415,14 @@ static void forward(const run_context *rc, const float *image, int32_t height, i
             const int32_t below = k - 1;
             float *up = buffer_at(rc, p->concat[below]) + d->encoder_channels[below - 1];
             const pyd_deconv_layer *u = &m->upsampler[k - 1];
-            pyd_deconv2x2s2_worker(h, w, u->in_channels, d->decoder_channels[3], temp1, u->weights,
-                                   u->bias, u->out_channels, p->concat_stride[below], up,
-                                   PYD_ACTIVATION_LEAKY_RELU, d->leaky_alpha, thread, threads);
+            float *scratch =
+                buffer_at(rc, p->scratch) + p->scratch_per_thread * (size_t)thread;
+            pyd_deconv2x2s2_gemm_worker(h, w, u->in_channels, d->decoder_channels[3], temp1,
+                                        u->ukernel, u->packed, u->out_channels,
+                                        p->concat_stride[below], up, PYD_ACTIVATION_LEAKY_RELU,
+                                        d->leaky_alpha, scratch, thread, threads);
             snprintf(name, sizeof name, "L%d.upsampler", (int)k);
-            const layer_event e = {name, "deconv2x2s2 scalar", 2 * h, 2 * w, u->out_channels,
+            const layer_event e = {name, "deconv gemm", u->ukernel, 2 * h, 2 * w, u->out_channels,
                                    p->concat_stride[below], up,
                                    (int64_t)h * w * 4 * u->in_channels * u->out_channels};
             end_layer(rc, thread, &e);
@@ -425,12 +435,25 @@ static void forward(const run_context *rc, const float *image, int32_t height, i
     pyd_sigmoid_head_worker(temp1, h, w, d->decoder_channels[3], d->output_scale, head, thread,
                             threads);
     snprintf(name, sizeof name, "L%d.disparity", (int)level);
-    const layer_event e = {name, "sigmoid head", h, w, 1, 1, head, 0};
+    const layer_event e = {name, "sigmoid head", NULL, h, w, 1, 1, head, 0};
     end_layer(rc, thread, &e);
     pyd_resize_bilinear_worker(head, h, w, 1, disparity, out_height, out_width, d->resize, thread,
                                threads);
-    const layer_event r = {"resize", "bilinear resize", out_height, out_width, 1, 1, disparity, 0};
+    const layer_event r = {"resize", "bilinear resize", NULL, out_height, out_width, 1, 1,
+                           disparity, 0};
     end_layer(rc, thread, &r);
+}
+
+/* Whether no value is NaN or infinite, by the exponent bits: a branch-free loop that compilers
+ * vectorise (isfinite() per element does not). */
+static int all_finite(const float *values, size_t n) {
+    uint32_t bad = 0;
+    for (size_t i = 0; i < n; i++) {
+        uint32_t bits;
+        memcpy(&bits, &values[i], sizeof bits);
+        bad |= (uint32_t)((bits & 0x7F800000u) == 0x7F800000u);
+    }
+    return bad == 0;
 }
 
 static pydnet_status check_infer_args(const pydnet_model *model, const pydnet_workspace *ws,
@@ -466,11 +489,13 @@ static pydnet_status check_infer_args(const pydnet_model *model, const pydnet_wo
                              (int)out_width, 4 * MAX_IMAGE_SIDE);
     }
     const size_t n = (size_t)height * (size_t)width * 3;
-    for (size_t i = 0; i < n; i++) {
-        if (!isfinite(image[i])) {
-            return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
-                                 "the image has a NaN or infinite value at pixel %zu", i / 3);
+    if (!all_finite(image, n)) {
+        size_t i = 0;
+        while (i < n && isfinite(image[i])) {
+            i++;
         }
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                             "the image has a NaN or infinite value at pixel %zu", i / 3);
     }
     return PYDNET_OK;
 }
@@ -564,7 +589,14 @@ static void record_layer(void *state, const layer_event *e) {
         if (ps->repeat == 0) {
             pydnet_layer_profile *row = &ps->rows[ps->layer];
             snprintf(row->name, sizeof row->name, "%s", e->name);
-            snprintf(row->kernel, sizeof row->kernel, "%s", e->kernel);
+            /* "im2col 14x32__avx512": the algorithm and the micro-kernel's tile and ISA */
+            const char *shape = "";
+            if (e->ukernel != NULL) {
+                const char *u = strstr(e->ukernel->name, "ukernel_");
+                shape = u != NULL ? u + strlen("ukernel_") : e->ukernel->name;
+            }
+            snprintf(row->kernel, sizeof row->kernel, "%s%s%s", e->algorithm,
+                     e->ukernel != NULL ? " " : "", shape);
             row->height = e->height;
             row->width = e->width;
             row->channels = e->channels;
