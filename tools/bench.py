@@ -61,8 +61,12 @@ def _level_module(weights: str, level: int, size: tuple[int, int]):
 
 
 def _runner(kind: str, spec: dict):
-    """A function level -> (run() -> output HxW) for one runtime, set up in the worker."""
+    """A function level -> (run() -> output HxW) for one runtime, set up in the worker. A kind
+    "engine@N" is the engine at N threads (for the thread scaling, in the same run)."""
     threads, size, levels = spec["threads"], spec["size"], spec["levels"]
+    if "@" in kind:
+        kind, count = kind.split("@")
+        threads = int(count)
     x = np.load(spec["input"])  # HxWx3 float32 at the network size
     chw = np.ascontiguousarray(x.transpose(2, 0, 1)[None])
     runs = {}
@@ -201,6 +205,7 @@ def _export_peers(weights: str, levels, size, x_path: str, tmp: str, kinds: list
 def _available(kind: str) -> bool:
     import importlib.util
 
+    kind = kind.split("@")[0]
     needs = {
         "engine": ["pydnet_engine"],
         "torch": ["torch"],
@@ -220,9 +225,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--calls", type=int, default=5, help="timed calls per block")
     parser.add_argument(
         "--runtimes", nargs="+", default=["engine", "torch", "onnxruntime", "ncnn"],
-        choices=["engine", "torch", "onnxruntime", "ncnn"],
+        help="engine, torch, onnxruntime, ncnn, or engine@N: the engine at N threads",
     )  # fmt: skip
     args = parser.parse_args(argv)
+    for kind in args.runtimes:
+        base, _, count = kind.partition("@")
+        if base not in ("engine", "torch", "onnxruntime", "ncnn") or (
+            count and (base != "engine" or not count.isdigit() or int(count) < 1)
+        ):
+            parser.error(f"unknown runtime {kind!r}")
     if args.threads < 1 or args.blocks < 1 or args.calls < 1:
         parser.error("--threads, --blocks and --calls must be positive")
     kinds = [k for k in args.runtimes if _available(k)]

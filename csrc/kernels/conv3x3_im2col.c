@@ -114,9 +114,8 @@ void pyd_conv3x3_worker(const pyd_conv3x3_shape *s, const pyd_gemm_ukernel *uk,
     const size_t ldc = (size_t)s->out_stride;
     const float *bias = packed + blocks * k * nr;
 
-    /* The partition is the same in every thread: panels of whole tiles, about four per thread
-     * where the layer is large enough, and for small layers the output channel blocks split too
-     * so that every thread has work. */
+    /* Panels of whole tiles, about four per thread where the layer is large enough, and for
+     * small layers the output channel blocks split too so that every thread has work. */
     const size_t tiles = div_up(pixels, mr);
     size_t per_panel = div_up(tiles, 4 * (size_t)threads);
     const size_t cap = tiles_per_panel_max(k, mr);
@@ -127,10 +126,15 @@ void pyd_conv3x3_worker(const pyd_conv3x3_shape *s, const pyd_gemm_ukernel *uk,
         groups = div_up(2 * (size_t)threads, panels);
         groups = groups > blocks ? blocks : groups;
     }
-    size_t begin, end;
-    pyd_share(panels * groups, thread, threads, &begin, &end);
-    size_t built = (size_t)-1; /* the panel whose patches are in scratch */
-    for (size_t task = begin; task < end; task++) {
+    /* Tasks are taken dynamically, so a thread that the OS preempts delays its layer by one task
+     * rather than by its whole static share. Each output is computed by one task, the same way
+     * whichever thread runs it: results do not depend on the schedule. */
+    (void)thread;
+    size_t built = (size_t)-1; /* the panel whose patches are in this thread's scratch */
+    const long tasks = (long)(panels * groups);
+#pragma omp for schedule(dynamic, 1) nowait
+    for (long task_index = 0; task_index < tasks; task_index++) {
+        const size_t task = (size_t)task_index;
         const size_t panel = task / groups, group = task % groups;
         const size_t first = panel * panel_pixels;
         const size_t count = pixels - first < panel_pixels ? pixels - first : panel_pixels;

@@ -94,10 +94,12 @@ void pyd_deconv2x2s2_gemm_worker(int32_t in_height, int32_t in_width, int32_t in
     const size_t pixels = (size_t)in_height * (size_t)in_width, ow = 2 * (size_t)in_width;
     const float *bias = packed + blocks * cin * nr;
     float *a_tail = scratch, *tile = scratch + mr * cin;
-    size_t begin, end;
-    pyd_share((pixels + mr - 1) / mr, thread, threads, &begin, &end);
-    for (size_t t = begin; t < end; t++) {
-        const size_t first = t * mr, rows = pixels - first < mr ? pixels - first : mr;
+    (void)thread;
+    (void)threads;
+    const long tiles = (long)((pixels + mr - 1) / mr);
+#pragma omp for schedule(dynamic, 4) nowait
+    for (long tile_index = 0; tile_index < tiles; tile_index++) {
+        const size_t first = (size_t)tile_index * mr, rows = pixels - first < mr ? pixels - first : mr;
         const float *a = input + first * (size_t)in_stride;
         size_t lda = (size_t)in_stride;
         if (rows < mr) {

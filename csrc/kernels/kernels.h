@@ -119,8 +119,9 @@ void pyd_conv3x3_pack(int32_t in_channels, int32_t out_channels, uint32_t nr,
 /* Floats of im2col scratch one thread needs for a convolution of this shape and micro-kernel. */
 size_t pyd_conv3x3_scratch_floats(int32_t in_channels, uint32_t mr);
 
-/* The share of one 3x3 convolution that thread `thread` of `threads` computes; every thread of
- * the team calls it with the same arguments and its own scratch, and the caller synchronises. */
+/* One 3x3 convolution computed by the calling OpenMP team: every thread calls it with the same
+ * arguments and its own scratch (threads: the team size), takes tasks dynamically, and returns
+ * without waiting; the caller synchronises. */
 void pyd_conv3x3_worker(const pyd_conv3x3_shape *shape, const pyd_gemm_ukernel *ukernel,
                         const float *input, const float *packed, float *output, float *scratch,
                         int thread, int threads);
