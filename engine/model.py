@@ -112,6 +112,39 @@ def _as_rgb_float(img: Any, channels: str) -> np.ndarray:
     return np.ascontiguousarray(x, dtype=np.float32)
 
 
+def _frame(img: Any, channels: str) -> tuple[Any, Any]:
+    """A pydnet_frame for img, and the objects that must stay alive while C reads it. 8-bit
+    images go to C as they are (row padding allowed; C normalises and reorders BGR); float
+    images are checked, made float32 RGB, and passed as such."""
+    if (
+        isinstance(img, np.ndarray)
+        and img.dtype == np.uint8
+        and channels in ("rgb", "bgr")
+        and img.ndim == 3
+        and img.shape[2] == 3
+        and 0 < img.shape[0] <= MAX_SIDE
+        and 0 < img.shape[1] <= MAX_SIDE
+    ):
+        if img.strides[1:] != (3, 1) or img.strides[0] < 3 * img.shape[1]:
+            img = np.ascontiguousarray(img)
+        fmt = lib.PYDNET_FORMAT_BGR_U8 if channels == "bgr" else lib.PYDNET_FORMAT_RGB_U8
+        row_stride = img.strides[0]
+        # the buffer spans from the first pixel to the end of the last row's pixels
+        span = row_stride * (img.shape[0] - 1) + 3 * img.shape[1]
+        base = np.lib.stride_tricks.as_strided(img, shape=(span,), strides=(1,), writeable=False)
+        data = ffi.from_buffer("uint8_t[]", base)
+    else:
+        img = _as_rgb_float(img, channels)
+        fmt, row_stride = lib.PYDNET_FORMAT_RGB_F32, img.strides[0]
+        data = ffi.from_buffer("float[]", img)
+    frame = ffi.new("pydnet_frame *")
+    frame.data = data
+    frame.height, frame.width = img.shape[0], img.shape[1]
+    frame.row_stride = row_stride
+    frame.format = fmt
+    return frame, (img, data)
+
+
 def _check_level(level: Any, num_levels: int) -> int:
     if isinstance(level, bool) or not isinstance(level, (int, np.integer)):
         raise InvalidInputError(f"level must be an integer 1..{num_levels}, got {level!r}")
@@ -228,8 +261,22 @@ class Model:
         """The disparity of img (HxWx3, uint8 0..255 or float 0..1) at `level`, as a float32
         HxW array at the image's own size. See pydnet_engine.infer."""
         level = _check_level(level, self.info.num_levels)
-        x = self.prepare(img, size=size, channels=channels)
-        return self._run(x, level, (img.shape[0], img.shape[1]))
+        h, w = self.network_size(size)
+        frame, keep = _frame(img, channels)
+        out = np.empty(img.shape[:2], dtype=np.float32)
+        error = ffi.new("pydnet_error *")
+        workspace = self._acquire()
+        try:
+            status = lib.pydnet_infer_frame(
+                self._handle, workspace, frame, h, w, level,
+                ffi.from_buffer("float[]", out, require_writable=True), out.shape[0],
+                out.shape[1], error,
+            )  # fmt: skip
+        finally:
+            self._release(workspace)
+        del keep
+        _raise_for(status, error)
+        return out
 
     def run_network(
         self, x: np.ndarray, level: int = 1, out_size: tuple[int, int] | None = None

@@ -243,3 +243,55 @@ def test_profile_rows(model):
     assert all(r["median_ms"] >= 0 for r in result["layers"]) and result["total_ms"] > 0
     with pytest.raises(InvalidInputError):
         model.profile(x, level=2, repeats=0)
+
+
+def test_frames_in_every_layout(model):
+    """uint8 frames go to C as they are: padded rows, BGR order, and frames at or off the network
+    size all give what the float path gives."""
+    img = photograph("coffee")  # 400x600, resized by C
+    want = model.infer(img.astype(np.float32) / 255.0, 2)
+    np.testing.assert_allclose(model.infer(img, 2), want, atol=1e-6)
+    padded = np.zeros((img.shape[0], img.shape[1] + 5, 3), np.uint8)
+    padded[:, : img.shape[1]] = img
+    np.testing.assert_array_equal(model.infer(padded[:, : img.shape[1]], 2), model.infer(img, 2))
+    bgr = np.ascontiguousarray(img[:, :, ::-1])
+    np.testing.assert_array_equal(model.infer(bgr, 2, channels="bgr"), model.infer(img, 2))
+    at_size = photograph("astronaut")[:256]  # 256x512: read in place by the first layer
+    x = at_size.astype(np.float32) / 255.0
+    np.testing.assert_allclose(model.infer(at_size, 1), model.run_network(x, 1), atol=1e-6)
+    np.testing.assert_allclose(
+        model.infer(np.ascontiguousarray(at_size[:, :, ::-1]), 1, channels="bgr"),
+        model.run_network(x, 1),
+        atol=1e-6,
+    )
+
+
+def test_caller_buffer_matches_workspace(model):
+    """pydnet_infer_frame_in_buffer, in exactly pydnet_workspace_size bytes at an odd address,
+    gives the workspace path's result; one byte less is refused."""
+    from pydnet_engine._pydnet import ffi, lib
+
+    img = photograph("coffee")
+    for level in (1, 4):
+        size = lib.pydnet_workspace_size(model._handle, level, 0, 0)
+        assert size > 256 * 512 * 3 * 4
+        raw = np.zeros(size + 1, np.uint8)
+        buffer = ffi.from_buffer(raw[1:])  # deliberately misaligned
+        frame = ffi.new("pydnet_frame *")
+        frame.data = ffi.from_buffer(img)
+        frame.height, frame.width, frame.format = img.shape[0], img.shape[1], 0
+        out = np.empty(img.shape[:2], np.float32)
+        err = ffi.new("pydnet_error *")
+        outp = ffi.from_buffer("float[]", out, require_writable=True)
+        status = lib.pydnet_infer_frame_in_buffer(
+            model._handle, buffer, size, frame, 0, 0, level, outp, *img.shape[:2], err
+        )
+        assert status == lib.PYDNET_OK, ffi.string(err.message)
+        np.testing.assert_array_equal(out, model.infer(img, level))
+        status = lib.pydnet_infer_frame_in_buffer(
+            model._handle, buffer, size - 1, frame, 0, 0, level, outp, *img.shape[:2], err
+        )
+        assert status == lib.PYDNET_ERROR_INVALID_ARGUMENT
+        assert b"pydnet_workspace_size" in ffi.string(err.message)
+    assert lib.pydnet_workspace_size(model._handle, 7, 0, 0) == 0
+    assert lib.pydnet_workspace_size(model._handle, 1, 100, 64) == 0

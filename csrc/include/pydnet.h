@@ -73,6 +73,22 @@ typedef enum pydnet_isa {
 
 #define PYDNET_FLAG_UNTRAINED 1
 
+/* Pixel formats of an input frame (pydnet_frame). */
+typedef enum pydnet_pixel_format {
+    PYDNET_FORMAT_RGB_U8 = 0,   /* interleaved 8-bit R, G, B (0..255) */
+    PYDNET_FORMAT_BGR_U8 = 1,   /* interleaved 8-bit B, G, R, as OpenCV frames */
+    PYDNET_FORMAT_RGB_F32 = 2   /* interleaved float R, G, B in [0, 1] */
+} pydnet_pixel_format;
+
+/* A camera frame as it is in memory. The model is trained on RGB; BGR frames are reordered as
+ * they are read. */
+typedef struct pydnet_frame {
+    const void *data;           /* not kept */
+    int32_t height, width;      /* any size */
+    int64_t row_stride;         /* bytes from one row to the next; 0 = width * 3 * element size */
+    int32_t format;             /* a pydnet_pixel_format */
+} pydnet_frame;
+
 typedef struct pydnet_error {
     int32_t status;                            /* a pydnet_status */
     char message[PYDNET_ERROR_MESSAGE_SIZE];   /* NUL-terminated */
@@ -187,6 +203,34 @@ PYDNET_API pydnet_status pydnet_infer_with_hook(const pydnet_model *model,
                                                 float *disparity, int32_t out_height,
                                                 int32_t out_width, pydnet_layer_hook hook,
                                                 void *user_data, pydnet_error *error);
+
+/* Runs PyD-Net on a frame of any size and pixel format. The frame is resized (bilinear, the
+ * model's resize convention) to the network input size net_height x net_width (0, 0: the model's
+ * nominal size), unless it already has that size, in which case the first layer reads it in place
+ * and normalises 8-bit values (v / 255) as it gathers them: no copy. `disparity` is out_height x
+ * out_width floats (typically the frame's size). */
+PYDNET_API pydnet_status pydnet_infer_frame(const pydnet_model *model, pydnet_workspace *workspace,
+                                            const pydnet_frame *frame, int32_t net_height,
+                                            int32_t net_width, int32_t level, float *disparity,
+                                            int32_t out_height, int32_t out_width,
+                                            pydnet_error *error);
+
+/* Bytes of memory pydnet_infer_frame_in_buffer needs at `level` for a network input of
+ * net_height x net_width (0, 0: nominal), whatever the frame's size and format; 0 for invalid
+ * arguments. */
+PYDNET_API size_t pydnet_workspace_size(const pydnet_model *model, int32_t level,
+                                        int32_t net_height, int32_t net_width);
+
+/* pydnet_infer_frame entirely in caller memory: `buffer` (any alignment, at least
+ * pydnet_workspace_size bytes) holds every intermediate; the call allocates nothing. The buffer
+ * is not kept; one buffer serves one call at a time. */
+PYDNET_API pydnet_status pydnet_infer_frame_in_buffer(const pydnet_model *model, void *buffer,
+                                                      size_t buffer_size,
+                                                      const pydnet_frame *frame,
+                                                      int32_t net_height, int32_t net_width,
+                                                      int32_t level, float *disparity,
+                                                      int32_t out_height, int32_t out_width,
+                                                      pydnet_error *error);
 
 /* Profiles inference at `level`: runs it `repeats` times and returns one row per layer in
  * execution order (at most max_rows; *row_count is the number of layers, which may be larger) with

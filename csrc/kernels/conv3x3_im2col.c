@@ -58,17 +58,29 @@ static inline void copy_floats(float *dst, const float *src, size_t n) {
     }
 }
 
+/* One tap of an 8-bit frame: three values normalised to [0, 1], BGR reordered to RGB. */
+static inline void gather_u8(float *dst, const uint8_t *src, int bgr) {
+    const float scale = 1.0f / 255.0f;
+    dst[0] = (float)src[bgr ? 2 : 0] * scale;
+    dst[1] = (float)src[1] * scale;
+    dst[2] = (float)src[bgr ? 0 : 2] * scale;
+}
+
 /* Gathers the 3x3 patches of output pixels [first, first + count) into rows of `panel`, and
  * zero rows up to `rows` so that the last micro-kernel tile reads defined values. */
-static void im2col_panel(const pyd_conv3x3_shape *s, const float *input, size_t first, size_t count,
+static void im2col_panel(const pyd_conv3x3_shape *s, const void *input, size_t first, size_t count,
                          size_t rows, float *panel) {
     const size_t cin = (size_t)s->in_channels;
     const size_t krow = 9 * cin;
+    const int u8 = s->in_format != PYD_INPUT_F32, bgr = s->in_format == PYD_INPUT_BGR_U8;
+    const size_t pixel = u8 ? 3 : (size_t)s->in_stride;
+    const size_t row_stride =
+        s->in_row_stride > 0 ? (size_t)s->in_row_stride : (size_t)s->in_width * pixel;
     int32_t oy = (int32_t)(first / (size_t)s->out_width);
     int32_t ox = (int32_t)(first % (size_t)s->out_width);
     /* When pixels are dense (in_stride == cin) a row of three taps is one contiguous run of
      * 3 * cin floats, whatever the stride. */
-    const int dense_rows = s->in_stride == s->in_channels;
+    const int dense_rows = !u8 && s->in_stride == s->in_channels;
     for (size_t p = 0; p < count; p++) {
         float *dst = panel + p * krow;
         const int32_t ix0 = ox * s->stride - s->pad_left;
@@ -80,7 +92,19 @@ static void im2col_panel(const pyd_conv3x3_shape *s, const float *input, size_t 
                 memset(taps, 0, 3 * cin * sizeof(float));
                 continue;
             }
-            const float *row = input + (size_t)iy * (size_t)s->in_width * (size_t)s->in_stride;
+            if (u8) {
+                const uint8_t *row = (const uint8_t *)input + (size_t)iy * row_stride;
+                for (int32_t kx = 0; kx < 3; kx++) {
+                    const int32_t ix = ix0 + kx;
+                    if (ix < 0 || ix >= s->in_width) {
+                        memset(taps + 3 * kx, 0, 3 * sizeof(float));
+                    } else {
+                        gather_u8(taps + 3 * kx, row + 3 * (size_t)ix, bgr);
+                    }
+                }
+                continue;
+            }
+            const float *row = (const float *)input + (size_t)iy * row_stride;
             if (dense_rows && inside_x) {
                 copy_floats(taps, row + (size_t)ix0 * cin, 3 * cin);
                 continue;
@@ -106,7 +130,7 @@ static void im2col_panel(const pyd_conv3x3_shape *s, const float *input, size_t 
 }
 
 void pyd_conv3x3_worker(const pyd_conv3x3_shape *s, const pyd_gemm_ukernel *uk,
-                        const float *input, const float *packed, float *output, float *scratch,
+                        const void *input, const float *packed, float *output, float *scratch,
                         int thread, int threads) {
     const size_t pixels = (size_t)s->out_height * (size_t)s->out_width;
     const size_t k = 9 * (size_t)s->in_channels, mr = uk->mr, nr = uk->nr;
@@ -156,11 +180,12 @@ void pyd_conv3x3_worker(const pyd_conv3x3_shape *s, const pyd_gemm_ukernel *uk,
     }
 }
 
-int32_t pyd_conv3x3_run(int32_t ukernel, const pyd_conv3x3_shape *shape, const float *input,
+int32_t pyd_conv3x3_run(int32_t ukernel, const pyd_conv3x3_shape *shape, const void *input,
                         const float *weights_oihw, const float *bias, float *output,
                         int32_t threads) {
     const pyd_gemm_ukernel *uk = pyd_gemm_ukernel_at(ukernel);
-    if (uk == NULL || !pyd_isa_supported(uk->isa) || threads < 1) {
+    if (uk == NULL || !pyd_isa_supported(uk->isa) || threads < 1 ||
+        (shape->in_format != PYD_INPUT_F32 && shape->in_channels != 3)) {
         return -1;
     }
     const size_t packed_floats =

@@ -26,6 +26,12 @@ typedef enum pyd_activation {
 /* One 3x3 convolution, channels-last. The output pixel (oy, ox) reads input rows
  * oy * stride - pad_top + 0..2 and columns ox * stride - pad_left + 0..2; taps outside the input
  * are zero. */
+typedef enum pyd_input_format {
+    PYD_INPUT_F32 = 0,      /* floats, in_stride a pixel */
+    PYD_INPUT_RGB_U8 = 1,   /* 8-bit RGB, 3 bytes a pixel, read as v / 255 */
+    PYD_INPUT_BGR_U8 = 2    /* 8-bit BGR, reordered to RGB as read */
+} pyd_input_format;
+
 typedef struct pyd_conv3x3_shape {
     int32_t in_height, in_width, in_channels, in_stride;     /* in_stride: floats per input pixel */
     int32_t out_height, out_width, out_channels, out_stride;
@@ -33,6 +39,8 @@ typedef struct pyd_conv3x3_shape {
     int32_t pad_top, pad_left;
     int32_t activation;                                      /* a pyd_activation */
     float alpha;
+    int32_t in_format;          /* a pyd_input_format; 8-bit formats need in_channels == 3 */
+    int64_t in_row_stride;      /* elements (floats or bytes) a row; 0: in_width * pixel size */
 } pyd_conv3x3_shape;
 
 /* The GEMM micro-kernels of this build (kernels.inc), for tests and tools: index 0..count-1. */
@@ -47,7 +55,7 @@ int32_t pyd_isa_supported(int32_t isa);
 /* Runs one 3x3 convolution with micro-kernel `ukernel` (an index as above) on `threads` threads,
  * packing the PyTorch-layout weights [cout][cin][3][3] first. Returns 0, or -1 if the kernel
  * cannot run here or memory ran out. For tests; models pack once at load. */
-int32_t pyd_conv3x3_run(int32_t ukernel, const pyd_conv3x3_shape *shape, const float *input,
+int32_t pyd_conv3x3_run(int32_t ukernel, const pyd_conv3x3_shape *shape, const void *input,
                         const float *weights_oihw, const float *bias, float *output,
                         int32_t threads);
 
@@ -123,7 +131,7 @@ size_t pyd_conv3x3_scratch_floats(int32_t in_channels, uint32_t mr);
  * arguments and its own scratch (threads: the team size), takes tasks dynamically, and returns
  * without waiting; the caller synchronises. */
 void pyd_conv3x3_worker(const pyd_conv3x3_shape *shape, const pyd_gemm_ukernel *ukernel,
-                        const float *input, const float *packed, float *output, float *scratch,
+                        const void *input, const float *packed, float *output, float *scratch,
                         int thread, int threads);
 
 void pyd_deconv2x2s2_worker(int32_t in_height, int32_t in_width, int32_t in_channels,
@@ -144,6 +152,11 @@ void pyd_deconv2x2s2_gemm_worker(int32_t in_height, int32_t in_width, int32_t in
                                  int32_t out_channels, int32_t out_stride, float *output,
                                  int32_t activation, float alpha, float *scratch, int thread,
                                  int threads);
+/* pyd_resize_bilinear_worker from a frame: 3 channels of float (format PYD_INPUT_F32) or 8-bit
+ * RGB/BGR (normalised to [0, 1], reordered to RGB), rows row_stride elements apart. */
+void pyd_resize_frame_worker(const void *src, int32_t src_height, int32_t src_width,
+                             int64_t row_stride, int32_t format, float *dst, int32_t dst_height,
+                             int32_t dst_width, int32_t mode, int thread, int threads);
 void pyd_resize_bilinear_worker(const float *src, int32_t src_height, int32_t src_width,
                                 int32_t channels, float *dst, int32_t dst_height,
                                 int32_t dst_width, int32_t mode, int thread, int threads);

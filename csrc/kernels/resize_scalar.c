@@ -55,3 +55,41 @@ void pyd_resize_bilinear(const float *src, int32_t src_height, int32_t src_width
     pyd_resize_bilinear_worker(src, src_height, src_width, channels, dst, dst_height, dst_width,
                                mode, PYD_THREAD_ID(), PYD_TEAM_SIZE());
 }
+
+/* One sample of a frame, normalised to [0, 1] and in RGB order. */
+static inline float frame_sample(const void *src, size_t offset, int32_t c, int32_t format) {
+    if (format == PYD_INPUT_F32) {
+        return ((const float *)src)[offset + (size_t)c];
+    }
+    const int32_t channel = format == PYD_INPUT_BGR_U8 ? 2 - c : c;
+    return (float)((const uint8_t *)src)[offset + (size_t)channel] * (1.0f / 255.0f);
+}
+
+void pyd_resize_frame_worker(const void *src, int32_t src_height, int32_t src_width,
+                             int64_t row_stride, int32_t format, float *dst, int32_t dst_height,
+                             int32_t dst_width, int32_t mode, int thread, int threads) {
+    const size_t rs = row_stride > 0 ? (size_t)row_stride : (size_t)src_width * 3;
+    size_t begin, end;
+    pyd_share((size_t)dst_height, thread, threads, &begin, &end);
+    for (size_t y = begin; y < end; y++) {
+        int32_t y0, y1;
+        float fy;
+        source_coord((int32_t)y, src_height, dst_height, mode, &y0, &y1, &fy);
+        float *out = dst + y * (size_t)dst_width * 3;
+        for (int32_t x = 0; x < dst_width; x++) {
+            int32_t x0, x1;
+            float fx;
+            source_coord(x, src_width, dst_width, mode, &x0, &x1, &fx);
+            const size_t a = (size_t)y0 * rs + 3 * (size_t)x0, b = (size_t)y0 * rs + 3 * (size_t)x1;
+            const size_t c = (size_t)y1 * rs + 3 * (size_t)x0, d = (size_t)y1 * rs + 3 * (size_t)x1;
+            for (int32_t ch = 0; ch < 3; ch++) {
+                const float p00 = frame_sample(src, a, ch, format);
+                const float p01 = frame_sample(src, b, ch, format);
+                const float p10 = frame_sample(src, c, ch, format);
+                const float p11 = frame_sample(src, d, ch, format);
+                const float top = p00 + (p01 - p00) * fx, bottom = p10 + (p11 - p10) * fx;
+                out[(size_t)x * 3 + (size_t)ch] = top + (bottom - top) * fy;
+            }
+        }
+    }
+}

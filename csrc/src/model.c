@@ -241,6 +241,7 @@ typedef struct plan {
     size_t scratch;                         /* im2col panels, one per thread */
     size_t scratch_per_thread;              /* floats */
     size_t head;                            /* the level's disparity before the resize */
+    size_t input;                           /* the resized frame, when it is not at network size */
     size_t total;
 } plan;
 
@@ -253,7 +254,7 @@ static size_t conv_scratch(const pyd_conv_layer *c) {
 }
 
 static void make_plan(const pydnet_model *m, int32_t height, int32_t width, int32_t level,
-                      plan *p) {
+                      int with_input, plan *p) {
     const pydnet_info *d = &m->info;
     const int32_t levels = d->num_levels;
     size_t temp_floats = 0, scratch = 0, at = 0;
@@ -289,6 +290,10 @@ static void make_plan(const pydnet_model *m, int32_t height, int32_t width, int3
     at += p->scratch_per_thread * (size_t)m->threads * sizeof(float);
     p->head = at;
     at += align_up((size_t)(height >> level) * (size_t)(width >> level) * sizeof(float));
+    p->input = at;
+    if (with_input) {
+        at += align_up((size_t)height * (size_t)width * 3 * sizeof(float));
+    }
     p->total = at;
 }
 
@@ -337,9 +342,9 @@ static void end_layer(const run_context *rc, int thread, const layer_event *even
 
 /* One 3x3 convolution layer, run by every thread of the team on its share. */
 static void run_conv(const run_context *rc, int thread, int threads, const pyd_conv_layer *layer,
-                     const float *in, int32_t in_h, int32_t in_w, int32_t in_stride,
-                     int32_t stride, float *out, int32_t out_stride, int32_t activation,
-                     const char *name) {
+                     const void *in, int32_t in_format, int64_t in_row_stride, int32_t in_h,
+                     int32_t in_w, int32_t in_stride, int32_t stride, float *out,
+                     int32_t out_stride, int32_t activation, const char *name) {
     const pydnet_model *m = rc->model;
     pyd_conv3x3_shape s;
     s.in_height = in_h;
@@ -353,6 +358,8 @@ static void run_conv(const run_context *rc, int thread, int threads, const pyd_c
     s.stride = stride;
     s.activation = activation;
     s.alpha = m->info.leaky_alpha;
+    s.in_format = in_format;
+    s.in_row_stride = in_row_stride;
     float *scratch = buffer_at(rc, rc->plan->scratch) + rc->plan->scratch_per_thread * (size_t)thread;
     pyd_conv3x3_worker(&s, layer->ukernel, in, layer->packed, out, scratch, thread, threads);
     const layer_event e = {name,
@@ -369,8 +376,35 @@ static void run_conv(const run_context *rc, int thread, int threads, const pyd_c
 
 /* The whole forward pass, run by every thread of one OpenMP team: one fork per inference and a
  * barrier between layers, instead of a fork and join per layer. */
-static void forward(const run_context *rc, const float *image, int32_t height, int32_t width,
-                    int32_t level, float *disparity, int32_t out_height, int32_t out_width) {
+/* The internal format of a frame's pixel format. */
+static int32_t input_format(int32_t format) {
+    return format == PYDNET_FORMAT_RGB_U8   ? PYD_INPUT_RGB_U8
+           : format == PYDNET_FORMAT_BGR_U8 ? PYD_INPUT_BGR_U8
+                                            : PYD_INPUT_F32;
+}
+
+static size_t frame_element_size(const pydnet_frame *f) {
+    return f->format == PYDNET_FORMAT_RGB_F32 ? sizeof(float) : 1;
+}
+
+/* A frame's row stride in elements (bytes or floats). */
+static int64_t frame_row_elements(const pydnet_frame *f) {
+    return f->row_stride > 0 ? f->row_stride / (int64_t)frame_element_size(f)
+                             : (int64_t)f->width * 3;
+}
+
+/* The network input: a frame at the network size, read in place, or the resized frame. */
+typedef struct network_input {
+    const void *data;
+    int32_t format;             /* a pyd_input_format */
+    int64_t row_stride;         /* elements */
+    const pydnet_frame *resize_from;    /* not NULL: resize this frame into `resized` first */
+    float *resized;                     /* then data == resized */
+} network_input;
+
+static void forward(const run_context *rc, const network_input *input, int32_t height,
+                    int32_t width, int32_t level, float *disparity, int32_t out_height,
+                    int32_t out_width) {
     const int thread = PYD_THREAD_ID(), threads = PYD_TEAM_SIZE();
     const pydnet_model *m = rc->model;
     const pydnet_info *d = &m->info;
@@ -379,20 +413,33 @@ static void forward(const run_context *rc, const float *image, int32_t height, i
     float *temp0 = buffer_at(rc, p->temp[0]), *temp1 = buffer_at(rc, p->temp[1]);
     char name[64];
 
-    /* Encoder: conv{i}a (stride 2) into a temporary, conv{i}b into the level's concat buffer. */
-    const float *in = image;
-    int32_t in_stride = 3;
+    if (input->resize_from != NULL) {
+        const pydnet_frame *f = input->resize_from;
+        pyd_resize_frame_worker(f->data, f->height, f->width, frame_row_elements(f),
+                                input_format(f->format), input->resized, height, width, d->resize,
+                                thread, threads);
+#pragma omp barrier
+    }
+
+    /* Encoder: conv{i}a (stride 2) into a temporary, conv{i}b into the level's concat buffer.
+     * The first layer reads the network input in its own format (8-bit frames in place). */
+    const void *in = input->data;
+    int32_t in_format = input->format, in_stride = 3;
+    int64_t in_row_stride = input->row_stride;
     for (int32_t i = 1; i <= levels; i++) {
         const int32_t h = height >> i, w = width >> i;
         float *features = buffer_at(rc, p->concat[i]);
         snprintf(name, sizeof name, "pyramid.conv%da", (int)i);
-        run_conv(rc, thread, threads, &m->encoder[i - 1][0], in, h * 2, w * 2, in_stride, 2, temp0,
-                 d->encoder_channels[i - 1], PYD_ACTIVATION_LEAKY_RELU, name);
+        run_conv(rc, thread, threads, &m->encoder[i - 1][0], in, in_format, in_row_stride, h * 2,
+                 w * 2, in_stride, 2, temp0, d->encoder_channels[i - 1],
+                 PYD_ACTIVATION_LEAKY_RELU, name);
         snprintf(name, sizeof name, "pyramid.conv%db", (int)i);
-        run_conv(rc, thread, threads, &m->encoder[i - 1][1], temp0, h, w,
+        run_conv(rc, thread, threads, &m->encoder[i - 1][1], temp0, PYD_INPUT_F32, 0, h, w,
                  d->encoder_channels[i - 1], 1, features, p->concat_stride[i],
                  PYD_ACTIVATION_LEAKY_RELU, name);
         in = features;
+        in_format = PYD_INPUT_F32;
+        in_row_stride = 0;
         in_stride = p->concat_stride[i];
     }
 
@@ -405,8 +452,8 @@ static void forward(const run_context *rc, const float *image, int32_t height, i
         for (int j = 0; j < 4; j++) {
             float *dst = (j % 2 == 0) ? temp0 : temp1;
             snprintf(name, sizeof name, "L%d.estimator.disp%d", (int)k, j + 3);
-            run_conv(rc, thread, threads, &m->decoder[k - 1][j], src, h, w, src_stride, 1, dst,
-                     d->decoder_channels[j],
+            run_conv(rc, thread, threads, &m->decoder[k - 1][j], src, PYD_INPUT_F32, 0, h, w,
+                     src_stride, 1, dst, d->decoder_channels[j],
                      j < 3 ? PYD_ACTIVATION_LEAKY_RELU : PYD_ACTIVATION_NONE, name);
             src = dst;
             src_stride = d->decoder_channels[j];
@@ -456,31 +503,93 @@ static int all_finite(const float *values, size_t n) {
     return bad == 0;
 }
 
-static pydnet_status check_infer_args(const pydnet_model *model, const pydnet_workspace *ws,
-                                      const float *image, int32_t height, int32_t width,
-                                      int32_t level, const float *disparity, int32_t out_height,
-                                      int32_t out_width, pydnet_error *error) {
-    if (model == NULL || ws == NULL || image == NULL || disparity == NULL) {
-        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
-                             "model, workspace, image and disparity must not be NULL");
+static pydnet_status check_frame(const pydnet_frame *f, pydnet_error *error) {
+    if (f->data == NULL) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT, "the frame's data is NULL");
     }
-    if (ws->model != model) {
+    if (f->format != PYDNET_FORMAT_RGB_U8 && f->format != PYDNET_FORMAT_BGR_U8 &&
+        f->format != PYDNET_FORMAT_RGB_F32) {
         return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
-                             "the workspace was created for another model");
+                             "frame format %d; use a pydnet_pixel_format", (int)f->format);
     }
+    if (f->height <= 0 || f->width <= 0 || f->height > 4 * MAX_IMAGE_SIDE ||
+        f->width > 4 * MAX_IMAGE_SIDE) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                             "frame size %dx%d must be positive, at most %d a side",
+                             (int)f->height, (int)f->width, 4 * MAX_IMAGE_SIDE);
+    }
+    const size_t element = frame_element_size(f);
+    const int64_t row_bytes = (int64_t)f->width * 3 * (int64_t)element;
+    if (f->row_stride != 0 && (f->row_stride < row_bytes || f->row_stride % (int64_t)element)) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                             "row_stride %lld: it must be 0 or at least %lld bytes (width x 3 x "
+                             "%zu), a multiple of %zu",
+                             (long long)f->row_stride, (long long)row_bytes, element, element);
+    }
+    if (f->format == PYDNET_FORMAT_RGB_F32) {
+        const int64_t rs = frame_row_elements(f);
+        for (int32_t y = 0; y < f->height; y++) {
+            const float *row = (const float *)f->data + (size_t)y * (size_t)rs;
+            if (!all_finite(row, (size_t)f->width * 3)) {
+                return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                                     "the image has a NaN or infinite value in row %d", (int)y);
+            }
+        }
+    }
+    return PYDNET_OK;
+}
+
+/* Resolves (0, 0) to the nominal size and checks a network input size. */
+static pydnet_status network_size(const pydnet_model *model, int32_t *height, int32_t *width,
+                                  pydnet_error *error) {
+    if (*height == 0 && *width == 0) {
+        *height = model->info.input_height;
+        *width = model->info.input_width;
+    }
+    const int32_t multiple = (int32_t)1 << model->info.num_levels;
+    if (*height <= 0 || *width <= 0 || *height % multiple || *width % multiple ||
+        *height > MAX_IMAGE_SIDE || *width > MAX_IMAGE_SIDE) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                             "network input size %dx%d: height and width must be positive "
+                             "multiples of %d, at most %d",
+                             (int)*height, (int)*width, (int)multiple, MAX_IMAGE_SIDE);
+    }
+    return PYDNET_OK;
+}
+
+static pydnet_status check_level(const pydnet_model *model, int32_t level, pydnet_error *error) {
     const int32_t levels = model->info.num_levels;
     if (level < 1 || level > levels) {
         return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
                              "level %d is out of range; this model has levels 1..%d", (int)level,
                              (int)levels);
     }
-    const int32_t multiple = (int32_t)1 << levels;
-    if (height <= 0 || width <= 0 || height % multiple || width % multiple ||
-        height > MAX_IMAGE_SIDE || width > MAX_IMAGE_SIDE) {
+    return PYDNET_OK;
+}
+
+/* Checks everything, grows the workspace if it must (never when it has the capacity, as a
+ * caller's buffer does) and runs the forward pass on the frame. */
+static pydnet_status run(const pydnet_model *model, pydnet_workspace *workspace,
+                         const pydnet_frame *frame, int32_t height, int32_t width, int32_t level,
+                         float *disparity, int32_t out_height, int32_t out_width,
+                         const observer *obs, pydnet_error *error) {
+    if (model == NULL || workspace == NULL || frame == NULL || disparity == NULL) {
         return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
-                             "input size %dx%d: height and width must be positive multiples of %d, "
-                             "at most %d; resize the image first",
-                             (int)height, (int)width, (int)multiple, MAX_IMAGE_SIDE);
+                             "model, workspace, frame and disparity must not be NULL");
+    }
+    if (workspace->model != model) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                             "the workspace was created for another model");
+    }
+    pydnet_status status = check_level(model, level, error);
+    if (status == PYDNET_OK) {
+        status = network_size(model, &height, &width, error);
+    }
+    if (status == PYDNET_OK) {
+        status = check_frame(frame, error);
+    }
+    if (status != PYDNET_OK) {
+        return status;
     }
     if (out_height <= 0 || out_width <= 0 || out_height > 4 * MAX_IMAGE_SIDE ||
         out_width > 4 * MAX_IMAGE_SIDE) {
@@ -488,30 +597,9 @@ static pydnet_status check_infer_args(const pydnet_model *model, const pydnet_wo
                              "output size %dx%d must be positive, at most %d", (int)out_height,
                              (int)out_width, 4 * MAX_IMAGE_SIDE);
     }
-    const size_t n = (size_t)height * (size_t)width * 3;
-    if (!all_finite(image, n)) {
-        size_t i = 0;
-        while (i < n && isfinite(image[i])) {
-            i++;
-        }
-        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
-                             "the image has a NaN or infinite value at pixel %zu", i / 3);
-    }
-    return PYDNET_OK;
-}
-
-/* Checks the arguments, grows the workspace if needed and runs the forward pass. */
-static pydnet_status run(const pydnet_model *model, pydnet_workspace *workspace,
-                         const float *image, int32_t height, int32_t width, int32_t level,
-                         float *disparity, int32_t out_height, int32_t out_width,
-                         const observer *obs, pydnet_error *error) {
-    pydnet_status status = check_infer_args(model, workspace, image, height, width, level,
-                                            disparity, out_height, out_width, error);
-    if (status != PYDNET_OK) {
-        return status;
-    }
+    const int resize = frame->height != height || frame->width != width;
     plan p;
-    make_plan(model, height, width, level, &p);
+    make_plan(model, height, width, level, resize, &p);
     if (workspace->capacity < p.total) {
         void *grown = pyd_aligned_alloc(p.total);
         if (grown == NULL) {
@@ -523,9 +611,34 @@ static pydnet_status run(const pydnet_model *model, pydnet_workspace *workspace,
         workspace->capacity = p.total;
     }
     const run_context rc = {model, workspace->buffer, &p, obs};
+    network_input input = {frame->data, input_format(frame->format), frame_row_elements(frame),
+                           NULL, NULL};
+    if (resize) {
+        float *resized = buffer_at(&rc, p.input);
+        input = (network_input){resized, PYD_INPUT_F32, 0, frame, resized};
+    }
 #pragma omp parallel num_threads(model->threads)
-    forward(&rc, image, height, width, level, disparity, out_height, out_width);
+    forward(&rc, &input, height, width, level, disparity, out_height, out_width);
     return set_ok(error);
+}
+
+/* A float RGB image at the network size as a frame. */
+static pydnet_frame float_frame(const float *image, int32_t height, int32_t width) {
+    const pydnet_frame f = {image, height, width, 0, PYDNET_FORMAT_RGB_F32};
+    return f;
+}
+
+/* pydnet_infer's contract: the image is at the network size, which must be valid. */
+static pydnet_status check_image_size(const pydnet_model *model, int32_t height, int32_t width,
+                                      pydnet_error *error) {
+    if (model == NULL) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT, "model must not be NULL");
+    }
+    if (height == 0 && width == 0) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                             "input size 0x0; resize the image to the network size first");
+    }
+    return network_size(model, &height, &width, error);
 }
 
 typedef struct hook_state {
@@ -550,7 +663,12 @@ pydnet_status pydnet_infer_with_hook(const pydnet_model *model, pydnet_workspace
                                      pydnet_error *error) {
     hook_state state = {hook, user_data};
     const observer obs = {call_hook, &state, 1};
-    return run(model, workspace, image, height, width, level, disparity, out_height, out_width,
+    const pydnet_status status = check_image_size(model, height, width, error);
+    if (status != PYDNET_OK) {
+        return status;
+    }
+    const pydnet_frame frame = float_frame(image, height, width);
+    return run(model, workspace, &frame, height, width, level, disparity, out_height, out_width,
                hook != NULL ? &obs : NULL, error);
 }
 
@@ -558,7 +676,55 @@ pydnet_status pydnet_infer(const pydnet_model *model, pydnet_workspace *workspac
                            const float *image, int32_t height, int32_t width, int32_t level,
                            float *disparity, int32_t out_height, int32_t out_width,
                            pydnet_error *error) {
-    return run(model, workspace, image, height, width, level, disparity, out_height, out_width,
+    return pydnet_infer_with_hook(model, workspace, image, height, width, level, disparity,
+                                  out_height, out_width, NULL, NULL, error);
+}
+
+pydnet_status pydnet_infer_frame(const pydnet_model *model, pydnet_workspace *workspace,
+                                 const pydnet_frame *frame, int32_t net_height, int32_t net_width,
+                                 int32_t level, float *disparity, int32_t out_height,
+                                 int32_t out_width, pydnet_error *error) {
+    return run(model, workspace, frame, net_height, net_width, level, disparity, out_height,
+               out_width, NULL, error);
+}
+
+size_t pydnet_workspace_size(const pydnet_model *model, int32_t level, int32_t net_height,
+                             int32_t net_width) {
+    if (model == NULL || check_level(model, level, NULL) != PYDNET_OK ||
+        network_size(model, &net_height, &net_width, NULL) != PYDNET_OK) {
+        return 0;
+    }
+    plan p;
+    make_plan(model, net_height, net_width, level, 1, &p);
+    return p.total + PYD_ALIGNMENT; /* room to align a buffer of any alignment */
+}
+
+pydnet_status pydnet_infer_frame_in_buffer(const pydnet_model *model, void *buffer,
+                                           size_t buffer_size, const pydnet_frame *frame,
+                                           int32_t net_height, int32_t net_width, int32_t level,
+                                           float *disparity, int32_t out_height,
+                                           int32_t out_width, pydnet_error *error) {
+    if (model == NULL || buffer == NULL) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                             "model and buffer must not be NULL");
+    }
+    const size_t needed = pydnet_workspace_size(model, level, net_height, net_width);
+    if (needed == 0) {
+        pydnet_status status = check_level(model, level, error);
+        return status != PYDNET_OK ? status : network_size(model, &net_height, &net_width, error);
+    }
+    if (buffer_size < needed) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                             "the buffer has %zu bytes; this level and size need %zu "
+                             "(pydnet_workspace_size)",
+                             buffer_size, needed);
+    }
+    const uintptr_t address = (uintptr_t)buffer;
+    const size_t skip = (PYD_ALIGNMENT - address % PYD_ALIGNMENT) % PYD_ALIGNMENT;
+    /* A workspace on the stack over the caller's memory: its capacity covers the plan, so run()
+     * allocates nothing. */
+    pydnet_workspace ws = {model, (uint8_t *)buffer + skip, buffer_size - skip};
+    return run(model, &ws, frame, net_height, net_width, level, disparity, out_height, out_width,
                NULL, error);
 }
 
@@ -642,21 +808,24 @@ pydnet_status pydnet_profile(const pydnet_model *model, pydnet_workspace *worksp
         free(all);
         return pyd_set_error(error, PYDNET_ERROR_OUT_OF_MEMORY, "out of memory");
     }
+    const pydnet_frame frame = float_frame(image, height, width);
+    pydnet_status status = check_image_size(model, height, width, error);
     profile_state ps = {all, times, 0, layers, 0, 0.0};
     const observer obs = {record_layer, &ps, 0};
     /* One warm-up pass grows the workspace and the caches. */
-    pydnet_status status =
-        run(model, workspace, image, height, width, level, out, height, width, NULL, error);
+    if (status == PYDNET_OK) {
+        status = run(model, workspace, &frame, height, width, level, out, height, width, NULL, error);
+    }
     for (int32_t r = 0; r < repeats && status == PYDNET_OK; r++) {
         ps.repeat = r;
         ps.layer = 0;
         ps.last = now_seconds();
-        status = run(model, workspace, image, height, width, level, out, height, width, &obs, error);
+        status = run(model, workspace, &frame, height, width, level, out, height, width, &obs, error);
     }
     double *whole = times + (size_t)repeats * (size_t)layers;
     for (int32_t r = 0; r < repeats && status == PYDNET_OK; r++) {
         const double t0 = now_seconds();
-        status = run(model, workspace, image, height, width, level, out, height, width, NULL, error);
+        status = run(model, workspace, &frame, height, width, level, out, height, width, NULL, error);
         whole[r] = now_seconds() - t0;
     }
     if (status == PYDNET_OK) {
