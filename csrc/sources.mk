@@ -3,14 +3,18 @@
 
 PYDNET_SOURCES = src/model.c src/loader.c src/dispatch.c \
 	kernels/conv3x3_im2col.c kernels/gemm_scalar.c kernels/deconv2x2_scalar.c \
-	kernels/resize_scalar.c kernels/head_scalar.c
+	kernels/resize_scalar.c kernels/head_scalar.c \
+	kernels/conv3x3_winograd.c kernels/winograd_scalar.c
 
 # ISA-specific kernels: compiled only for their architecture, each with its own flags only, and
 # called only when the CPU supports them (src/dispatch.c). Never -march=native.
-PYDNET_SOURCES_X86_64 = kernels/gemm_avx2.c kernels/gemm_avx512.c
-PYDNET_SOURCES_AARCH64 = kernels/gemm_neon.c
+PYDNET_SOURCES_X86_64 = kernels/gemm_avx2.c kernels/gemm_avx512.c \
+	kernels/winograd_avx2.c kernels/winograd_avx512.c
+PYDNET_SOURCES_AARCH64 = kernels/gemm_neon.c kernels/winograd_neon.c
 
 PYDNET_FLAGS_gemm_avx2 = -mavx2 -mfma
 PYDNET_FLAGS_gemm_avx512 = -mavx512f -mfma
+PYDNET_FLAGS_winograd_avx2 = -mavx2 -mfma
+PYDNET_FLAGS_winograd_avx512 = -mavx512f -mfma
 
 PYDNET_CFLAGS = -std=c11 -O3 -fopenmp -fvisibility=hidden

@@ -19,6 +19,7 @@ from .errors import InvalidInputError, UntrainedModelWarning, error_for_status
 
 PADDINGS = ("torch", "tf_same")
 ISAS = ("auto", "scalar", "avx2", "avx512", "neon")  # pydnet_isa order
+CONVS = ("auto", "im2col", "winograd", "winograd4", "winograd6")  # pydnet_conv order
 RESIZES = ("half_pixel", "tf_legacy")
 MAX_SIDE = 16384
 
@@ -72,6 +73,15 @@ def _check_isa(isa: Any) -> int:
     if not isinstance(isa, str) or isa.lower() not in ISAS:
         raise InvalidInputError(f"isa must be one of {', '.join(ISAS)}, got {isa!r}")
     return ISAS.index(isa.lower())
+
+
+def _check_conv(conv: Any) -> int:
+    """The pydnet_conv value of `conv`; None means $PYDNET_CONV, else "auto"."""
+    if conv is None:
+        conv = os.environ.get("PYDNET_CONV") or "auto"
+    if not isinstance(conv, str) or conv.lower() not in CONVS:
+        raise InvalidInputError(f"conv must be one of {', '.join(CONVS)}, got {conv!r}")
+    return CONVS.index(conv.lower())
 
 
 def _as_rgb_float(img: Any, channels: str) -> np.ndarray:
@@ -181,13 +191,15 @@ class Model:
         )
         self.threads = int(lib.pydnet_get_threads(self._handle))
         self.isa = ffi.string(lib.pydnet_isa_name(lib.pydnet_get_isa(self._handle))).decode()
+        self.conv = CONVS[lib.pydnet_get_conv(self._handle)]
 
     def __repr__(self) -> str:
         i = self.info
         return (
             f"<pydnet_engine.Model {self._source!r}: {i.num_levels} levels, "
             f"{i.parameter_count} parameters, padding={i.padding}, resize={i.resize}, "
-            f"input {i.input_size[0]}x{i.input_size[1]}, threads={self.threads}, isa={self.isa}"
+            f"input {i.input_size[0]}x{i.input_size[1]}, threads={self.threads}, "
+            f"isa={self.isa}, conv={self.conv}"
             f"{', UNTRAINED' if i.untrained else ''}>"
         )
 
@@ -399,26 +411,33 @@ def _finish_load(status: int, out: Any, error: Any, threads: int, source: str) -
     return model
 
 
-def _options(threads: Any, isa: Any) -> Any:
+def _options(threads: Any, isa: Any, conv: Any) -> Any:
     options = ffi.new("pydnet_options *")
     lib.pydnet_options_init(options)
     options.threads = _check_threads(threads)
     options.isa = _check_isa(isa)
+    options.conv = _check_conv(conv)
     return options
 
 
 def load(
-    path: str | os.PathLike[str], threads: int | None = None, *, isa: str | None = None
+    path: str | os.PathLike[str],
+    threads: int | None = None,
+    *,
+    isa: str | None = None,
+    conv: str | None = None,
 ) -> Model:
     """Loads a weights.bin file (see tools/convert.py). threads: None for all cores. isa: "auto"
     (the best this CPU supports), or force "scalar", "avx2", "avx512" or "neon" (an ISA the CPU
-    lacks raises UnsupportedError); None reads $PYDNET_ISA, else "auto"."""
+    lacks raises UnsupportedError); None reads $PYDNET_ISA, else "auto". conv: the algorithm of
+    the stride-1 convolutions, "auto" (per layer by map size), "im2col", "winograd" (F(6,3) or
+    F(4,3) by size), "winograd4" or "winograd6"; None reads $PYDNET_CONV, else "auto"."""
     if not isinstance(path, (str, os.PathLike)):
         raise InvalidInputError(f"path must be a str or os.PathLike, got {type(path).__name__}")
     encoded = os.fsencode(path)
     if b"\0" in encoded:
         raise InvalidInputError(f"path {os.fspath(path)!r} contains a NUL character")
-    options = _options(threads, isa)
+    options = _options(threads, isa, conv)
     out = ffi.new("pydnet_model **")
     error = ffi.new("pydnet_error *")
     status = lib.pydnet_load_from_file(encoded, options, out, error)
@@ -426,12 +445,17 @@ def load(
 
 
 def load_bytes(
-    data: bytes, threads: int | None = None, source: str = "<memory>", *, isa: str | None = None
+    data: bytes,
+    threads: int | None = None,
+    source: str = "<memory>",
+    *,
+    isa: str | None = None,
+    conv: str | None = None,
 ) -> Model:
     """Loads a weights.bin image held in memory; arguments as for load()."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise InvalidInputError(f"data must be bytes, got {type(data).__name__}")
-    options = _options(threads, isa)
+    options = _options(threads, isa, conv)
     out = ffi.new("pydnet_model **")
     error = ffi.new("pydnet_error *")
     # Released on return, so no buffer export of `data` outlives the call (not even through a

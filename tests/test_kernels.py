@@ -124,6 +124,14 @@ def dot_tolerance(absref: np.ndarray, k: int) -> np.ndarray:
     return 1e-6 * math.sqrt(k) * absref + 1e-30
 
 
+# Winograd's allowed error, as a multiple of the direct-convolution tolerance. The transforms
+# multiply the rounding of the transformed input and weights by the norms of A, B and G
+# (Barabasz et al., arXiv 1803.10986), more for F(6,3)'s larger matrices. Measured worst ratios
+# over WINOGRAD_SIZES x WINOGRAD_CHANNELS and a 96 -> 64 layer, every micro-kernel here: 1.16
+# (F(4,3)) and 5.3 (F(6,3)); the factors leave about 3.5x over that.
+WINOGRAD_ERROR_FACTOR = {4: 4.0, 6: 20.0}
+
+
 def assert_close(got, ref, tol, what: str) -> None:
     got = np.asarray(got, dtype=np.float64)
     assert got.shape == ref.shape, f"{what}: shape {got.shape} != {ref.shape}"
@@ -203,8 +211,10 @@ def run_conv3x3(
     out_extra=0,
     out_offset=0,
     lead=0,
+    winograd=0,
 ):
-    """Runs pyd_conv3x3_im2col. The input is the channel slice [in_offset, in_offset + Cin) of a
+    """Runs the convolution on the kernel: im2col, or with winograd = 4 or 6 Winograd F(m, 3).
+    The input is the channel slice [in_offset, in_offset + Cin) of a
     buffer with in_stride = Cin + in_extra (other channels NaN); the output is written to channels
     [out_offset, out_offset + Cout) of a buffer with out_stride = Cout + out_extra, starting `lead`
     floats in. Returns (the output slice (out_h, out_w, Cout), the whole output buffer)."""
@@ -244,6 +254,12 @@ def run_conv3x3(
             fptr(scratch),
             threads,
         )
+    elif winograd:
+        status = lib.pyd_conv3x3_winograd_run(
+            winograd, kernel.index, shape, fptr(inbuf, in_offset), fptr(weights), fptr(bias),
+            fptr(outbuf, lead + out_offset), threads,
+        )  # fmt: skip
+        assert status == 0, f"pyd_conv3x3_winograd_run({winograd}, {kernel.name}) failed"
     else:
         status = lib.pyd_conv3x3_run(
             kernel.index,
@@ -296,6 +312,7 @@ def check_conv(
     *,
     layouts=("dense", "sliced"),
     threads=(1, 2),
+    winograd=0,
 ):
     h, wd, cin = x.shape
     cout = w.shape[0]
@@ -303,7 +320,7 @@ def check_conv(
     out_w, pad_left = conv_geometry(wd, stride, padding)
     acc, absacc = conv3x3_ref(x, w, b, stride, pad_top, pad_left, out_h, out_w)
     ref = leaky(acc, activation, alpha)
-    tol = dot_tolerance(absacc, 9 * cin)
+    tol = dot_tolerance(absacc, 9 * cin) * WINOGRAD_ERROR_FACTOR.get(winograd, 1.0)
     geometry = dict(stride=stride, pad_top=pad_top, pad_left=pad_left, out_h=out_h, out_w=out_w)
     layout_args = {
         "dense": {},
@@ -322,9 +339,10 @@ def check_conv(
                 activation=activation,
                 alpha=alpha,
                 threads=t,
+                winograd=winograd,
                 **layout_args[layout],
             )
-            what = f"{kernel.name} {h}x{wd}x{cin}->{cout} s{stride} {padding}"
+            what = f"{kernel.name} F{winograd} {h}x{wd}x{cin}->{cout} s{stride} {padding}"
             what += f" act{activation} {layout} t{t}"
             assert_close(got, ref, tol, what)
             if first is None:
@@ -337,6 +355,61 @@ def check_conv(
 
 # ------------------------------------------------------------------------------------------------
 # 3x3 convolution: tests
+
+WINOGRAD_SIZES = [(1, 1), (2, 3), (4, 4), (5, 7), (6, 6), (7, 13), (12, 12), (13, 20), (31, 33)]
+WINOGRAD_CHANNELS = [(1, 1), (3, 7), (8, 8), (16, 16), (17, 33), (24, 96)]
+
+
+@pytest.mark.skipif(not hasattr(lib, "pyd_conv3x3_winograd_run"), reason="no Winograd here")
+@pytest.mark.parametrize("m", [4, 6])
+@pytest.mark.parametrize("kernel", KERNEL_PARAMS)
+@pytest.mark.parametrize("h,w", WINOGRAD_SIZES, ids=[f"{h}x{w}" for h, w in WINOGRAD_SIZES])
+def test_winograd_sweep(kernel, m, h, w):
+    """Winograd F(m, 3) on each micro-kernel and its ISA's transforms, against the float64 direct
+    convolution: sizes below, at and between whole tiles (the overhang of the last tile row and
+    column must not be stored), channel counts off the vector width, slices of wider buffers,
+    both activations, threads 1 and 2 bitwise equal."""
+    for i, (cin, cout) in enumerate(WINOGRAD_CHANNELS):
+        x, wt, b = conv_case(h * 1000 + w * 10 + i, h, w, cin, cout)
+        activation, alpha = ACTIVATIONS[i % len(ACTIVATIONS)]
+        check_conv(kernel, x, wt, b, 1, "torch", activation, alpha, winograd=m)
+
+
+@pytest.mark.skipif(not hasattr(lib, "pyd_conv3x3_winograd_run"), reason="no Winograd here")
+@pytest.mark.parametrize("m", [4, 6])
+def test_winograd_error_is_bounded(m):
+    """The largest error of Winograd, relative to the direct-convolution tolerance, over whole
+    tiles and every channel pairing: below WINOGRAD_ERROR_FACTOR, and that factor not 10x above
+    it (else the sweep's tolerance would hide a lost digit)."""
+    kernel = next(k for k in CONV_KERNELS if k.supported and k.name.endswith("scalar"))
+    worst = 0.0
+    for h, w in [(13, 20), (31, 33)]:
+        for i, (cin, cout) in enumerate(WINOGRAD_CHANNELS):
+            x, wt, b = conv_case(h * 1000 + w * 10 + i, h, w, cin, cout)
+            acc, absacc = conv3x3_ref(x, wt, b, 1, 1, 1, h, w)
+            got, _ = run_conv3x3(
+                kernel, x, wt, b, stride=1, pad_top=1, pad_left=1, out_h=h, out_w=w,
+                activation=NONE, alpha=0.0, threads=1, winograd=m,
+            )  # fmt: skip
+            ratio = float((np.abs(got - acc) / dot_tolerance(absacc, 9 * cin)).max())
+            worst = max(worst, ratio)
+    assert WINOGRAD_ERROR_FACTOR[m] / 10 < worst < WINOGRAD_ERROR_FACTOR[m], worst
+
+
+@pytest.mark.skipif(not hasattr(lib, "pyd_conv3x3_winograd_run"), reason="no Winograd here")
+def test_winograd_refuses_what_it_cannot_run():
+    kernel = next(k for k in CONV_KERNELS if k.supported)
+    shape = ffi.new("pyd_conv3x3_shape *")
+    shape.in_height = shape.in_width = shape.out_height = shape.out_width = 4
+    shape.in_channels = shape.in_stride = shape.out_channels = shape.out_stride = 1
+    shape.stride, shape.pad_top, shape.pad_left = 1, 1, 1
+    buf = np.zeros(64, np.float32)
+    args = (shape, fptr(buf), fptr(buf), fptr(buf), fptr(buf), 1)
+    assert lib.pyd_conv3x3_winograd_run(5, kernel.index, *args) == -1
+    assert lib.pyd_conv3x3_winograd_run(4, -1, *args) == -1
+    shape.stride = 2
+    assert lib.pyd_conv3x3_winograd_run(4, kernel.index, *args) == -1
+
 
 CONV_SIZES = [(1, 1), (1, 7), (2, 2), (5, 3), (9, 7), (18, 17), (33, 65)]
 # Every in_channels and every out_channels value of the sweep, paired; the full cross product is
@@ -1081,6 +1154,7 @@ COVERED = {
     "pyd_isa_supported": "test_isa_queries",
     "pyd_deconv2x2_pack_weights": "test_deconv2x2_pack_weights_layout",
     "pyd_deconv2x2s2_run": "test_deconv2x2s2_sweep",
+    "pyd_conv3x3_winograd_run": "test_winograd_sweep",
     "pyd_deconv2x2s2": "test_deconv2x2s2_sweep",
     "pyd_resize_bilinear": "test_resize_bilinear",
     "pyd_sigmoid_head": "test_sigmoid_head",

@@ -15,7 +15,8 @@ from conftest import CONVENTIONS, model_bytes, photograph, random_input
 torch = pytest.importorskip("torch")
 from pydnet_engine import torch_reference as ref  # noqa: E402
 
-TOLERANCE = 1e-5
+TOLERANCE = 1e-5  # im2col (the foundation issue)
+WINOGRAD_TOLERANCE = 1e-4  # against float64, the Winograd issue's bound
 LEVELS = range(1, 7)
 
 
@@ -49,31 +50,37 @@ def pair(request):
     return model, reference_model(padding, resize), resize
 
 
+@pytest.mark.parametrize("conv", ["im2col", "winograd", "auto"])
 @pytest.mark.parametrize("isa", ISAS)
 @pytest.mark.parametrize("size", [(256, 512), (320, 640)])
-def test_network_matches_reference(pair, size, isa):
-    """Every ISA path this CPU can run (each its own micro-kernels) against the reference."""
+def test_network_matches_reference(pair, size, isa, conv):
+    """Every ISA path this CPU can run (each its own micro-kernels and transforms), with each
+    convolution algorithm, against the float64 reference."""
     _, net, resize = pair
     model = pydnet_engine.load_bytes(
-        model_bytes(net.descriptor.padding, resize), threads=2, isa=isa
+        model_bytes(net.descriptor.padding, resize), threads=2, isa=isa, conv=conv
     )
-    assert model.isa == isa
+    assert (model.isa, model.conv) == (isa, conv)
+    tolerance = TOLERANCE if conv == "im2col" else WINOGRAD_TOLERANCE
     x = random_input(*size, seed=size[0])
     for level in LEVELS:
         got = model.run_network(x, level)
         want = reference_disparity(net, x, level, size, resize)
         assert got.shape == size and got.dtype == np.float32
         err = np.abs(got - want).max()
-        assert err <= TOLERANCE, f"level {level}: max abs error {err:.3g}"
+        assert err <= tolerance, f"level {level}: max abs error {err:.3g}"
         # The comparison means something only if the map is neither flat nor saturated.
         assert want.std() > 1e-3 and 0.0 < want.min() and want.max() < 0.3
 
 
+@pytest.mark.parametrize("conv", ["im2col", "winograd6", "winograd4"])
 @pytest.mark.parametrize("name", ["astronaut", "coffee", "motorcycle_left"])
-def test_photograph_resized_by_infer(pair, name):
+def test_photograph_resized_by_infer(pair, name, conv):
     """infer() on a real photograph at its own size: the image resized to 256x512 with the model's
-    convention, the network, the disparity resized back, all against torch."""
-    model, net, resize = pair
+    convention, the network, the disparity resized back, all against torch (float64)."""
+    _, net, resize = pair
+    model = pydnet_engine.load_bytes(model_bytes(net.descriptor.padding, resize), conv=conv)
+    tolerance = TOLERANCE if conv == "im2col" else WINOGRAD_TOLERANCE
     img = photograph(name)
     h, w = img.shape[:2]
     x = torch.from_numpy(img.astype(np.float64) / 255.0).permute(2, 0, 1)[None]
@@ -83,7 +90,7 @@ def test_photograph_resized_by_infer(pair, name):
         want = reference_disparity(net, x, level, (h, w), resize)
         assert got.shape == (h, w)
         err = np.abs(got - want).max()
-        assert err <= TOLERANCE, f"{name} level {level}: max abs error {err:.3g}"
+        assert err <= tolerance, f"{name} level {level}: max abs error {err:.3g}"
 
 
 def test_mixed_conventions():

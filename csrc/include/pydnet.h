@@ -71,6 +71,15 @@ typedef enum pydnet_isa {
     PYDNET_ISA_NEON = 4     /* AArch64 NEON */
 } pydnet_isa;
 
+/* The convolution algorithm of the stride-1 3x3 layers. */
+typedef enum pydnet_conv {
+    PYDNET_CONV_AUTO = 0,           /* per layer, by a cost rule on its map size (see model.c) */
+    PYDNET_CONV_IM2COL = 1,         /* im2col + GEMM everywhere */
+    PYDNET_CONV_WINOGRAD = 2,       /* Winograd on every stride-1 layer, F(6,3) or F(4,3) by size */
+    PYDNET_CONV_WINOGRAD_F4 = 3,    /* Winograd F(4x4, 3x3) on every stride-1 layer */
+    PYDNET_CONV_WINOGRAD_F6 = 4     /* Winograd F(6x6, 3x3) on every stride-1 layer */
+} pydnet_conv;
+
 #define PYDNET_FLAG_UNTRAINED 1
 
 /* Pixel formats of an input frame (pydnet_frame). */
@@ -115,6 +124,7 @@ typedef struct pydnet_info {
 typedef struct pydnet_options {
     int32_t threads;            /* OpenMP threads per inference; 0 = all cores */
     int32_t isa;                /* a pydnet_isa; a forced ISA the CPU lacks fails the load */
+    int32_t conv;               /* a pydnet_conv; stride-2 layers always use im2col */
 } pydnet_options;
 
 /* One row of pydnet_profile: a layer in execution order. */
@@ -145,7 +155,7 @@ typedef void (*pydnet_layer_hook)(void *user_data, const pydnet_tensor_view *vie
 /* A static string naming a status, e.g. "PYDNET_ERROR_CHECKSUM". */
 PYDNET_API const char *pydnet_status_string(pydnet_status status);
 
-/* Sets `options` to the defaults (threads = 0: all cores; isa = auto). */
+/* Sets `options` to the defaults (threads = 0: all cores; isa and conv = auto). */
 PYDNET_API void pydnet_options_init(pydnet_options *options);
 
 /* Loads a weights.bin file. `options` may be NULL for the defaults. On success *model is a new
@@ -170,6 +180,9 @@ PYDNET_API int32_t pydnet_get_threads(const pydnet_model *model);
 
 /* The ISA whose kernels the model runs (a pydnet_isa, never AUTO). */
 PYDNET_API int32_t pydnet_get_isa(const pydnet_model *model);
+
+/* The pydnet_conv the model was loaded with (each layer's algorithm shows in pydnet_profile). */
+PYDNET_API int32_t pydnet_get_conv(const pydnet_model *model);
 
 /* A static name for a pydnet_isa: "auto", "scalar", "avx2", "avx512", "neon". */
 PYDNET_API const char *pydnet_isa_name(int32_t isa);

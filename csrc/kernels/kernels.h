@@ -17,6 +17,8 @@
 #include <stddef.h>
 #include <stdint.h>
 
+#include "pydnet.h"
+
 /* PYDNET_KERNELS_CDEF_BEGIN */
 typedef enum pyd_activation {
     PYD_ACTIVATION_NONE = 0,
@@ -65,6 +67,13 @@ int32_t pyd_conv3x3_run(int32_t ukernel, const pyd_conv3x3_shape *shape, const v
 int32_t pyd_gemm_ukernel_run(int32_t ukernel, size_t mr, size_t nr, size_t k, const float *a,
                              size_t lda, const float *b, const float *bias, float *c, size_t ldc,
                              int32_t activation, float alpha);
+
+/* Runs one stride-1 3x3 convolution by Winograd F(m x m, 3 x 3), m = 4 or 6, with micro-kernel
+ * `ukernel` for the per-frequency GEMMs and the transforms of its ISA, packing (transforming) the
+ * weights first. Returns 0, or -1 if it cannot run here or memory ran out. For tests. */
+int32_t pyd_conv3x3_winograd_run(int32_t m, int32_t ukernel, const pyd_conv3x3_shape *shape,
+                                 const float *input, const float *weights_oihw, const float *bias,
+                                 float *output, int32_t threads);
 
 /* Packs ConvTranspose2d weights [cin][cout][2][2] into [ci][(dy, dx, co)]. */
 void pyd_deconv2x2_pack_weights(int32_t in_channels, int32_t out_channels,
@@ -139,6 +148,18 @@ void pyd_deconv2x2s2_worker(int32_t in_height, int32_t in_width, int32_t in_chan
                             const float *bias, int32_t out_channels, int32_t out_stride,
                             float *output, int32_t activation, float alpha, int thread,
                             int threads);
+/* Winograd F(m, 3) layers: weights transformed in double at load (U = G w G^T) and packed per
+ * frequency as [ceil(cout / nr)][cin][nr], then a zero row; scratch per thread for the block
+ * buffers. The worker is called by every thread of a team, like pyd_conv3x3_worker, with the
+ * layer's unpadded bias. Stride 1, float input only. */
+size_t pyd_wino_packed_floats(int32_t m, int32_t in_channels, int32_t out_channels, uint32_t nr);
+void pyd_wino_pack(int32_t m, int32_t in_channels, int32_t out_channels, uint32_t nr,
+                   const float *weights_oihw, float *packed);
+size_t pyd_wino_scratch_floats(int32_t m, int32_t in_channels, int32_t out_channels, uint32_t mr);
+void pyd_wino_worker(int32_t m, const pyd_conv3x3_shape *shape, const pyd_gemm_ukernel *ukernel,
+                     const float *input, const float *packed, const float *bias, float *output,
+                     float *scratch, int thread, int threads);
+
 /* The transposed convolution as a GEMM on a conv micro-kernel (for N = 4 * cout): weights packed
  * as ceil(4 cout / nr) blocks of [cin][nr] then the bias per (dy, dx, co); scratch per thread:
  * pyd_deconv2x2_scratch_floats. The input needs no padding. */

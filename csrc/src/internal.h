@@ -14,8 +14,12 @@
 
 typedef struct pyd_conv_layer {
     int32_t in_channels, out_channels;
+    int32_t stride;
+    int32_t level;          /* its maps are the input's size / 2^level */
+    int32_t winograd;       /* 0: im2col; 4 or 6: Winograd F(m, 3) */
     const pyd_gemm_ukernel *ukernel;  /* chosen at load for this layer's width and the ISA */
-    float *packed;          /* weights and bias packed for ukernel (pyd_conv3x3_pack), in the arena */
+    float *packed;          /* pyd_conv3x3_pack or pyd_wino_pack for ukernel, in the arena */
+    float *bias;            /* the bias alone (Winograd applies it in the output transform) */
 } pyd_conv_layer;
 
 typedef struct pyd_deconv_layer {
@@ -28,6 +32,7 @@ struct pydnet_model {
     pydnet_info info;
     int32_t threads;
     int32_t isa;            /* a pydnet_isa, resolved (never AUTO) */
+    int32_t conv;           /* the pydnet_conv asked for */
     pyd_conv_layer encoder[PYDNET_MAX_LEVELS][2];      /* conv{i}a (stride 2), conv{i}b */
     pyd_conv_layer decoder[PYDNET_MAX_LEVELS][4];      /* L{k}.estimator.disp3..disp6 */
     pyd_deconv_layer upsampler[PYDNET_MAX_LEVELS];     /* L{k}.upsampler, k >= 2 */
@@ -58,6 +63,8 @@ pydnet_status pyd_parse_model(const uint8_t *data, size_t size, pydnet_model *mo
 /* The best ISA this CPU supports, and the micro-kernel of an ISA for a layer width (dispatch.c). */
 int32_t pyd_best_isa(void);
 const pyd_gemm_ukernel *pyd_select_gemm(int32_t isa, int32_t out_channels);
+
+int32_t pyd_choose_winograd(const pydnet_model *m, const pyd_conv_layer *c);
 
 void pyd_conv3x3_geometry(int32_t in, int32_t stride, int32_t padding, int32_t *out,
                           int32_t *pad_before);

@@ -64,7 +64,7 @@ typedef struct expected_tensor {
 } expected_tensor;
 
 static void expect_conv(expected_tensor *list, size_t *count, const char *layer, pyd_conv_layer *conv,
-                        uint32_t cin, uint32_t cout) {
+                        uint32_t cin, uint32_t cout, int32_t stride, int32_t level) {
     expected_tensor *w = &list[(*count)++];
     expected_tensor *b = &list[(*count)++];
     memset(w, 0, sizeof *w);
@@ -83,6 +83,8 @@ static void expect_conv(expected_tensor *list, size_t *count, const char *layer,
     w->conv = b->conv = conv;
     conv->in_channels = (int32_t)cin;
     conv->out_channels = (int32_t)cout;
+    conv->stride = stride;
+    conv->level = level;
 }
 
 static void expect_deconv(expected_tensor *list, size_t *count, const char *layer,
@@ -118,9 +120,9 @@ static size_t list_expected(pydnet_model *m, expected_tensor *list) {
     for (uint32_t i = 0; i < levels; i++) {
         const uint32_t c = (uint32_t)d->encoder_channels[i];
         snprintf(layer, sizeof layer, "pyramid.conv%ua", (unsigned)(i + 1));
-        expect_conv(list, &count, layer, &m->encoder[i][0], cin, c);
+        expect_conv(list, &count, layer, &m->encoder[i][0], cin, c, 2, (int32_t)i + 1);
         snprintf(layer, sizeof layer, "pyramid.conv%ub", (unsigned)(i + 1));
-        expect_conv(list, &count, layer, &m->encoder[i][1], c, c);
+        expect_conv(list, &count, layer, &m->encoder[i][1], c, c, 1, (int32_t)i + 1);
         cin = c;
     }
     for (uint32_t k = levels; k >= 1; k--) {
@@ -128,7 +130,7 @@ static size_t list_expected(pydnet_model *m, expected_tensor *list) {
         for (uint32_t j = 0; j < 4; j++) {
             const uint32_t out = (uint32_t)d->decoder_channels[j];
             snprintf(layer, sizeof layer, "L%u.estimator.disp%u", (unsigned)k, (unsigned)(j + 3));
-            expect_conv(list, &count, layer, &m->decoder[k - 1][j], in, out);
+            expect_conv(list, &count, layer, &m->decoder[k - 1][j], in, out, 1, (int32_t)k);
             in = out;
         }
         if (k >= 2) {
@@ -328,6 +330,13 @@ static pydnet_status read_values(const expected_tensor *t, float *dst, pydnet_er
     return PYDNET_OK;
 }
 
+static size_t packed_conv_floats(const pyd_conv_layer *c) {
+    return c->winograd ? pyd_wino_packed_floats(c->winograd, c->in_channels, c->out_channels,
+                                                c->ukernel->nr)
+                       : pyd_conv3x3_packed_floats(c->in_channels, c->out_channels,
+                                                   c->ukernel->nr);
+}
+
 /* Packs every layer (a weight tensor and its bias, adjacent in the list) into one arena. */
 static pydnet_status pack_tensors(pydnet_model *m, expected_tensor *list, size_t count,
                                   pydnet_error *error) {
@@ -335,9 +344,11 @@ static pydnet_status pack_tensors(pydnet_model *m, expected_tensor *list, size_t
     for (size_t i = 0; i + 1 < count; i += 2) {
         const expected_tensor *w = &list[i];
         if (w->kind == CONV_WEIGHT) {
-            w->conv->ukernel = pyd_select_gemm(m->isa, w->conv->out_channels);
-            arena_floats += align_floats(pyd_conv3x3_packed_floats(
-                w->conv->in_channels, w->conv->out_channels, w->conv->ukernel->nr));
+            pyd_conv_layer *c = w->conv;
+            c->ukernel = pyd_select_gemm(m->isa, c->out_channels);
+            c->winograd = pyd_choose_winograd(m, c);
+            arena_floats += align_floats(packed_conv_floats(c)) +
+                            align_floats((size_t)c->out_channels);
         } else {
             pyd_deconv_layer *d = w->deconv;
             d->ukernel = pyd_select_gemm(m->isa, 4 * d->out_channels);
@@ -369,10 +380,18 @@ static pydnet_status pack_tensors(pydnet_model *m, expected_tensor *list, size_t
         }
         if (w->kind == CONV_WEIGHT) {
             pyd_conv_layer *c = w->conv;
-            pyd_conv3x3_pack(c->in_channels, c->out_channels, c->ukernel->nr, scratch, bias, next);
+            if (c->winograd) {
+                pyd_wino_pack(c->winograd, c->in_channels, c->out_channels, c->ukernel->nr,
+                              scratch, next);
+            } else {
+                pyd_conv3x3_pack(c->in_channels, c->out_channels, c->ukernel->nr, scratch, bias,
+                                 next);
+            }
             c->packed = next;
-            next += align_floats(
-                pyd_conv3x3_packed_floats(c->in_channels, c->out_channels, c->ukernel->nr));
+            next += align_floats(packed_conv_floats(c));
+            memcpy(next, bias, (size_t)c->out_channels * sizeof(float));
+            c->bias = next;
+            next += align_floats((size_t)c->out_channels);
         } else {
             pyd_deconv_layer *d = w->deconv;
             pyd_deconv2x2_pack(d->in_channels, d->out_channels, d->ukernel->nr, scratch, bias,

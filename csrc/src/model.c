@@ -69,6 +69,7 @@ void pydnet_options_init(pydnet_options *options) {
     if (options != NULL) {
         options->threads = 0;
         options->isa = PYDNET_ISA_AUTO;
+        options->conv = PYDNET_CONV_AUTO;
     }
 }
 
@@ -122,6 +123,12 @@ pydnet_status pydnet_load_from_memory(const void *data, size_t size, const pydne
     } else {
         m->isa = opts.isa;
     }
+    if (opts.conv < PYDNET_CONV_AUTO || opts.conv > PYDNET_CONV_WINOGRAD_F6) {
+        pydnet_free(m);
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                             "conv is %d; use a pydnet_conv value", (int)opts.conv);
+    }
+    m->conv = opts.conv;
     const pydnet_status status = pyd_parse_model(data, size, m, error);
     if (status != PYDNET_OK) {
         pydnet_free(m);
@@ -190,6 +197,8 @@ int32_t pydnet_get_threads(const pydnet_model *model) { return model != NULL ? m
 
 int32_t pydnet_get_isa(const pydnet_model *model) { return model != NULL ? model->isa : 0; }
 
+int32_t pydnet_get_conv(const pydnet_model *model) { return model != NULL ? model->conv : 0; }
+
 /* ---------------------------------------------------------------- workspaces */
 
 pydnet_status pydnet_workspace_create(const pydnet_model *model, pydnet_workspace **workspace,
@@ -250,7 +259,29 @@ static size_t align_up(size_t n) { return (n + PYD_ALIGNMENT - 1) / PYD_ALIGNMEN
 static size_t max_size(size_t a, size_t b) { return a > b ? a : b; }
 
 static size_t conv_scratch(const pyd_conv_layer *c) {
-    return pyd_conv3x3_scratch_floats(c->in_channels, c->ukernel->mr);
+    return c->winograd ? pyd_wino_scratch_floats(c->winograd, c->in_channels, c->out_channels,
+                                                 c->ukernel->mr)
+                       : pyd_conv3x3_scratch_floats(c->in_channels, c->ukernel->mr);
+}
+
+/* The algorithm of a layer: 0 (im2col) or m of Winograd F(m, 3). Stride-2 layers use im2col.
+ * The automatic rule comes from per-layer measurements of the three algorithms on this engine
+ * (tools/profile.py with $PYDNET_CONV, 2 threads, AVX-512, 256x512 input): Winograd needs enough
+ * tiles to amortise its transforms, so maps under 16 pixels a side (at the model's nominal input)
+ * keep im2col; F(4,3) is fastest from 16 to 64 a side, F(6,3) (fewer, larger tiles) by a few
+ * percent from 128. Forced Winograd takes F(6,3) from 96 a side, else F(4,3). */
+int32_t pyd_choose_winograd(const pydnet_model *m, const pyd_conv_layer *c) {
+    if (c->stride != 1 || m->conv == PYDNET_CONV_IM2COL) {
+        return 0;
+    }
+    const int32_t h = m->info.input_height >> c->level, w = m->info.input_width >> c->level;
+    const int32_t side = h < w ? h : w;
+    switch (m->conv) {
+    case PYDNET_CONV_WINOGRAD_F4: return 4;
+    case PYDNET_CONV_WINOGRAD_F6: return 6;
+    case PYDNET_CONV_WINOGRAD: return side >= 96 ? 6 : 4;
+    default: return side >= 96 ? 6 : side >= 16 ? 4 : 0;
+    }
 }
 
 static void make_plan(const pydnet_model *m, int32_t height, int32_t width, int32_t level,
@@ -361,9 +392,16 @@ static void run_conv(const run_context *rc, int thread, int threads, const pyd_c
     s.in_format = in_format;
     s.in_row_stride = in_row_stride;
     float *scratch = buffer_at(rc, rc->plan->scratch) + rc->plan->scratch_per_thread * (size_t)thread;
-    pyd_conv3x3_worker(&s, layer->ukernel, in, layer->packed, out, scratch, thread, threads);
+    if (layer->winograd) {
+        pyd_wino_worker(layer->winograd, &s, layer->ukernel, in, layer->packed, layer->bias, out,
+                        scratch, thread, threads);
+    } else {
+        pyd_conv3x3_worker(&s, layer->ukernel, in, layer->packed, out, scratch, thread, threads);
+    }
     const layer_event e = {name,
-                           "im2col",
+                           layer->winograd == 6   ? "winograd F6"
+                           : layer->winograd == 4 ? "winograd F4"
+                                                  : "im2col",
                            layer->ukernel,
                            s.out_height,
                            s.out_width,

@@ -1,0 +1,194 @@
+/* 3x3 stride-1 convolution by Winograd F(4x4, 3x3) or F(6x6, 3x3), fused per block of tiles:
+ * transform the input of a block of nt tiles (a linear tile index that crosses tile rows), run
+ * one GEMM per frequency on the conv micro-kernels ([nt][cin] x [cin][cout]), and
+ * inverse-transform with bias and activation straight into the output. A block's transformed
+ * input and GEMM output stay in L2; the whole layer's transformed input is never materialised
+ * (../shared/notes/conv3x3.md). */
+#include <stdlib.h>
+#include <string.h>
+
+#include "kernels.h"
+
+/* Floats of one thread's block buffers: about 1 MiB, half of this machine's 2 MiB L2. */
+#define BLOCK_FLOATS (256u * 1024u)
+
+/* The kernel transforms G (alpha x 3) of F(4,3) and F(6,3), for the points of
+ * winograd_transforms.inc. Applied in double at load and rounded once. */
+static const double g4[6][3] = {{1.0 / 4, 0, 0},
+                                {-1.0 / 6, -1.0 / 6, -1.0 / 6},
+                                {-1.0 / 6, 1.0 / 6, -1.0 / 6},
+                                {1.0 / 24, 1.0 / 12, 1.0 / 6},
+                                {1.0 / 24, -1.0 / 12, 1.0 / 6},
+                                {0, 0, 1}};
+static const double g6[8][3] = {{1, 0, 0},
+                                {-2.0 / 9, -2.0 / 9, -2.0 / 9},
+                                {-2.0 / 9, 2.0 / 9, -2.0 / 9},
+                                {1.0 / 90, 1.0 / 45, 2.0 / 45},
+                                {1.0 / 90, -1.0 / 45, 2.0 / 45},
+                                {32.0 / 45, 16.0 / 45, 8.0 / 45},
+                                {32.0 / 45, -16.0 / 45, 8.0 / 45},
+                                {0, 0, 1}};
+
+static size_t div_up(size_t a, size_t b) { return (a + b - 1) / b; }
+
+static size_t alpha_of(int32_t m) { return (size_t)m + 2; }
+
+/* Leading dimension of a block's GEMM output: padded to the transforms' 16 lanes. */
+static size_t ldm_of(int32_t out_channels) { return div_up((size_t)out_channels, 16) * 16; }
+
+size_t pyd_wino_packed_floats(int32_t m, int32_t in_channels, int32_t out_channels, uint32_t nr) {
+    const size_t a = alpha_of(m), blocks = div_up((size_t)out_channels, nr);
+    /* per frequency [blocks][cin][nr], then one zero bias row for the GEMMs */
+    return a * a * blocks * (size_t)in_channels * nr + blocks * nr;
+}
+
+void pyd_wino_pack(int32_t m, int32_t in_channels, int32_t out_channels, uint32_t nr,
+                   const float *weights_oihw, float *packed) {
+    const size_t a = alpha_of(m), cin = (size_t)in_channels, cout = (size_t)out_channels;
+    const size_t blocks = div_up(cout, nr), plane = blocks * cin * nr;
+    const double(*g)[3] = m == 4 ? g4 : g6;
+    memset(packed, 0, pyd_wino_packed_floats(m, in_channels, out_channels, nr) * sizeof(float));
+    for (size_t co = 0; co < cout; co++) {
+        for (size_t ci = 0; ci < cin; ci++) {
+            const float *w = weights_oihw + (co * cin + ci) * 9;
+            double gw[8][3]; /* G w */
+            for (size_t i = 0; i < a; i++) {
+                for (size_t j = 0; j < 3; j++) {
+                    gw[i][j] = g[i][0] * w[j] + g[i][1] * w[3 + j] + g[i][2] * w[6 + j];
+                }
+            }
+            for (size_t i = 0; i < a; i++) {
+                for (size_t j = 0; j < a; j++) {
+                    const double u = gw[i][0] * g[j][0] + gw[i][1] * g[j][1] + gw[i][2] * g[j][2];
+                    packed[(i * a + j) * plane + (co / nr) * cin * nr + ci * nr + co % nr] =
+                        (float)u;
+                }
+            }
+        }
+    }
+}
+
+/* Tiles per block: whole micro-kernel tiles, as many as the buffers allow. */
+static size_t block_tiles_max(int32_t m, int32_t in_channels, int32_t out_channels, size_t mr) {
+    const size_t a = alpha_of(m);
+    const size_t per_tile = a * a * ((size_t)in_channels + ldm_of(out_channels));
+    const size_t n = BLOCK_FLOATS / (per_tile * mr);
+    return (n > 0 ? n : 1) * mr;
+}
+
+size_t pyd_wino_scratch_floats(int32_t m, int32_t in_channels, int32_t out_channels,
+                               uint32_t mr) {
+    const size_t a = alpha_of(m), nt = block_tiles_max(m, in_channels, out_channels, mr);
+    return a * a * nt * ((size_t)in_channels + ldm_of(out_channels));
+}
+
+/* The transforms of each ISA, declared here, defined in winograd_<isa>.c. */
+#define DECLARE_TRANSFORMS(isa)                                                                   \
+    void pyd_wino4_input__##isa(const pyd_conv3x3_shape *, const float *, size_t, size_t, size_t, \
+                                size_t, int32_t, float *);                                        \
+    void pyd_wino4_output__##isa(const pyd_conv3x3_shape *, const float *, size_t, size_t, size_t,\
+                                 size_t, int32_t, const float *, float *);                        \
+    void pyd_wino6_input__##isa(const pyd_conv3x3_shape *, const float *, size_t, size_t, size_t, \
+                                size_t, int32_t, float *);                                        \
+    void pyd_wino6_output__##isa(const pyd_conv3x3_shape *, const float *, size_t, size_t, size_t,\
+                                 size_t, int32_t, const float *, float *);
+DECLARE_TRANSFORMS(scalar)
+#if defined(__x86_64__) || defined(_M_X64)
+DECLARE_TRANSFORMS(avx2)
+DECLARE_TRANSFORMS(avx512)
+#endif
+#if defined(__aarch64__)
+DECLARE_TRANSFORMS(neon)
+#endif
+
+typedef void (*input_fn)(const pyd_conv3x3_shape *, const float *, size_t, size_t, size_t, size_t,
+                         int32_t, float *);
+typedef void (*output_fn)(const pyd_conv3x3_shape *, const float *, size_t, size_t, size_t,
+                          size_t, int32_t, const float *, float *);
+
+/* The transforms for the ISA of the micro-kernel, so that both run on the same vector unit. */
+static void transforms(int32_t isa, int32_t m, input_fn *in, output_fn *out) {
+#define PICK(suffix)                                                                              \
+    do {                                                                                          \
+        *in = m == 4 ? pyd_wino4_input__##suffix : pyd_wino6_input__##suffix;                     \
+        *out = m == 4 ? pyd_wino4_output__##suffix : pyd_wino6_output__##suffix;                  \
+        return;                                                                                   \
+    } while (0)
+    switch (isa) {
+#if defined(__x86_64__) || defined(_M_X64)
+    case PYDNET_ISA_AVX2: PICK(avx2);
+    case PYDNET_ISA_AVX512: PICK(avx512);
+#endif
+#if defined(__aarch64__)
+    case PYDNET_ISA_NEON: PICK(neon);
+#endif
+    default: PICK(scalar);
+    }
+#undef PICK
+}
+
+void pyd_wino_worker(int32_t m, const pyd_conv3x3_shape *s, const pyd_gemm_ukernel *uk,
+                     const float *input, const float *packed, const float *bias, float *output,
+                     float *scratch, int thread, int threads) {
+    (void)thread;
+    const size_t a = alpha_of(m), cin = (size_t)s->in_channels, cout = (size_t)s->out_channels;
+    const size_t mr = uk->mr, nr = uk->nr, blocks = div_up(cout, nr), ldm = ldm_of(s->out_channels);
+    const size_t plane = blocks * cin * nr;
+    const float *zeros = packed + a * a * plane;
+    const int32_t tiles_x = (int32_t)div_up((size_t)s->out_width, (size_t)m);
+    const size_t tiles = (size_t)tiles_x * div_up((size_t)s->out_height, (size_t)m);
+    /* Blocks of whole micro-kernel tiles, small enough for about four per thread. */
+    size_t nt = block_tiles_max(m, s->in_channels, s->out_channels, mr);
+    const size_t balanced = div_up(div_up(tiles, 4 * (size_t)threads), mr) * mr;
+    nt = balanced < nt ? balanced : nt;
+    float *v = scratch, *mbuf = scratch + a * a * nt * cin;
+    input_fn transform_in;
+    output_fn transform_out;
+    transforms(uk->isa, m, &transform_in, &transform_out);
+    const long nblocks = (long)div_up(tiles, nt);
+#pragma omp for schedule(dynamic, 1) nowait
+    for (long b = 0; b < nblocks; b++) {
+        const size_t first = (size_t)b * nt, count = tiles - first < nt ? tiles - first : nt;
+        const size_t rows = div_up(count, mr) * mr;
+        transform_in(s, input, first, count, rows, nt, tiles_x, v);
+        for (size_t f = 0; f < a * a; f++) {
+            const float *vf = v + f * nt * cin;
+            float *mf = mbuf + f * nt * ldm;
+            for (size_t jb = 0; jb < blocks; jb++) {
+                const float *u = packed + f * plane + jb * cin * nr;
+                for (size_t r = 0; r < rows; r += mr) {
+                    uk->fn(count - r < mr ? count - r : mr, cout - jb * nr, cin, vf + r * cin, cin,
+                           u, zeros, mf + r * ldm + jb * nr, ldm, PYD_ACTIVATION_NONE, 0.0f);
+                }
+            }
+        }
+        transform_out(s, mbuf, ldm, nt, first, count, tiles_x, bias, output);
+    }
+}
+
+int32_t pyd_conv3x3_winograd_run(int32_t m, int32_t ukernel, const pyd_conv3x3_shape *shape,
+                                 const float *input, const float *weights_oihw, const float *bias,
+                                 float *output, int32_t threads) {
+    const pyd_gemm_ukernel *uk = pyd_gemm_ukernel_at(ukernel);
+    if (uk == NULL || !pyd_isa_supported(uk->isa) || threads < 1 || (m != 4 && m != 6) ||
+        shape->stride != 1 || shape->in_format != PYD_INPUT_F32) {
+        return -1;
+    }
+    const size_t packed_floats =
+        pyd_wino_packed_floats(m, shape->in_channels, shape->out_channels, uk->nr);
+    const size_t per_thread =
+        pyd_wino_scratch_floats(m, shape->in_channels, shape->out_channels, uk->mr);
+    const size_t bytes = (packed_floats + per_thread * (size_t)threads) * sizeof(float);
+    float *packed = aligned_alloc(64, (bytes + 63) / 64 * 64);
+    if (packed == NULL) {
+        return -1;
+    }
+    pyd_wino_pack(m, shape->in_channels, shape->out_channels, uk->nr, weights_oihw, packed);
+    float *scratch = packed + (packed_floats + 15) / 16 * 16;
+#pragma omp parallel num_threads(threads)
+    pyd_wino_worker(m, shape, uk, input, packed, bias, output,
+                    scratch + per_thread * (size_t)PYD_THREAD_ID(), PYD_THREAD_ID(),
+                    PYD_TEAM_SIZE());
+    free(packed);
+    return 0;
+}

@@ -1,0 +1,15 @@
+/* Winograd transforms on AVX2 + FMA: 8 channels a vector. Compiled with -mavx2 -mfma alone. */
+#include <immintrin.h>
+
+#define PYD_WINO_SUFFIX avx2
+#define VEC __m256
+#define VL 8
+#define VLOAD(p) _mm256_loadu_ps(p)
+#define VSTORE(p, v) _mm256_storeu_ps(p, v)
+#define VZERO() _mm256_setzero_ps()
+#define VADD(a, b) _mm256_add_ps(a, b)
+#define VSUB(a, b) _mm256_sub_ps(a, b)
+#define VMULS(a, s) _mm256_mul_ps(a, _mm256_set1_ps(s))
+#define VFMAS(a, b, s) _mm256_fmadd_ps(b, _mm256_set1_ps(s), a) /* a + b * s */
+#define VLEAKY(x, alpha) _mm256_max_ps(x, _mm256_mul_ps(x, _mm256_set1_ps(alpha)))
+#include "winograd_transforms.inc"

@@ -1,0 +1,15 @@
+/* Winograd transforms on AVX-512F: 16 channels a vector. Compiled with -mavx512f alone. */
+#include <immintrin.h>
+
+#define PYD_WINO_SUFFIX avx512
+#define VEC __m512
+#define VL 16
+#define VLOAD(p) _mm512_loadu_ps(p)
+#define VSTORE(p, v) _mm512_storeu_ps(p, v)
+#define VZERO() _mm512_setzero_ps()
+#define VADD(a, b) _mm512_add_ps(a, b)
+#define VSUB(a, b) _mm512_sub_ps(a, b)
+#define VMULS(a, s) _mm512_mul_ps(a, _mm512_set1_ps(s))
+#define VFMAS(a, b, s) _mm512_fmadd_ps(b, _mm512_set1_ps(s), a) /* a + b * s */
+#define VLEAKY(x, alpha) _mm512_max_ps(x, _mm512_mul_ps(x, _mm512_set1_ps(alpha)))
+#include "winograd_transforms.inc"
