@@ -256,13 +256,14 @@ def test_frames_in_every_layout(model):
     np.testing.assert_array_equal(model.infer(padded[:, : img.shape[1]], 2), model.infer(img, 2))
     bgr = np.ascontiguousarray(img[:, :, ::-1])
     np.testing.assert_array_equal(model.infer(bgr, 2, channels="bgr"), model.infer(img, 2))
-    at_size = photograph("astronaut")[:256]  # 256x512: read in place by the first layer
-    x = at_size.astype(np.float32) / 255.0
-    np.testing.assert_allclose(model.infer(at_size, 1), model.run_network(x, 1), atol=1e-6)
-    np.testing.assert_allclose(
+    at_size = np.ascontiguousarray(photograph("astronaut")[:256])
+    assert at_size.shape == (256, 512, 3)  # read in place by the first layer
+    # The first layer normalises as v * (1/255) in float32: the same input, bitwise.
+    x = at_size.astype(np.float32) * np.float32(1.0 / 255.0)
+    np.testing.assert_array_equal(model.infer(at_size, 1), model.run_network(x, 1))
+    np.testing.assert_array_equal(
         model.infer(np.ascontiguousarray(at_size[:, :, ::-1]), 1, channels="bgr"),
         model.run_network(x, 1),
-        atol=1e-6,
     )
 
 
