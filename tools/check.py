@@ -1,13 +1,15 @@
 #!/usr/bin/env python3
-"""Compare the engine with the PyTorch reference on one input, at every level.
+"""Compare the engine with the PyTorch reference on one input, at every level, per algorithm.
 
-    python tools/check.py ckpt.pt weights.bin [--image PATH] [--layers] [--tolerance 1e-5]
+    python tools/check.py ckpt.pt weights.bin [--image PATH] [--layers] [--conv im2col winograd4]
 
 The reference is pydnet_engine.torch_reference.PyDNet with the checkpoint's weights and the
-conventions recorded in weights.bin, run in float64; the engine runs weights.bin. Both see the same
-network input (the image resized by the engine to the model's input size). Prints the max abs and
-max relative error of the disparity per level (and per layer with --layers) and exits 1 when any
-level's max abs error exceeds the tolerance, 2 on bad input.
+conventions recorded in weights.bin, run in float64; the engine runs weights.bin once per
+convolution algorithm (im2col, Winograd F(4,3), F(6,3), and the automatic per-layer choice). All
+see the same network input (the image resized by the engine to the model's input size). Prints
+the max abs and max relative error of the disparity per level and algorithm (and per layer with
+--layers) and exits 1 when a level's max abs error exceeds its tolerance (1e-5 for im2col, 1e-4
+for Winograd and auto, or --tolerance), 2 on bad input.
 """
 
 from __future__ import annotations
@@ -49,7 +51,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--image", help="input image (default: a scikit-image photograph)")
     parser.add_argument("--size", type=_parse_size, help="network input HxW (default: nominal)")
     parser.add_argument("--layers", action="store_true", help="also compare every layer")
-    parser.add_argument("--tolerance", type=float, default=1e-5, help="max abs error allowed")
+    parser.add_argument(
+        "--tolerance", type=float, help="max abs error allowed (default 1e-5 im2col, 1e-4 others)"
+    )
+    parser.add_argument(
+        "--conv", nargs="+", default=["im2col", "winograd4", "winograd6", "auto"],
+        choices=["im2col", "winograd", "winograd4", "winograd6", "auto"],
+    )  # fmt: skip
     parser.add_argument("--threads", type=int, help="engine threads (default: all cores)")
     args = parser.parse_args(argv)
 
@@ -63,7 +71,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", pydnet_engine.UntrainedModelWarning)
-            model = pydnet_engine.load(args.weights, threads=args.threads)
+            models = {
+                c: pydnet_engine.load(args.weights, threads=args.threads, conv=c) for c in args.conv
+            }
+        model = models[args.conv[0]]
         desc, _ = read_weights(args.weights)
         tensors = state_dict_to_tensors(load_checkpoint(args.checkpoint), desc)
         img, source = _load_image(args.image)
@@ -78,35 +89,37 @@ def main(argv: list[str] | None = None) -> int:
     t = torch.from_numpy(x.astype(np.float64)).permute(2, 0, 1)[None]
     h, w = x.shape[:2]
     print(f"input: {source}, network size {h}x{w}, padding {desc.padding}, resize {desc.resize}")
-    print("level  max abs err  max rel err  disparity range")
-    worst = 0.0
+    print(f"isa {model.isa}; max abs / max rel error of the disparity against float64 torch")
+    print("level  " + "".join(f"{c:>24s}" for c in args.conv) + "   disparity range")
+    failed = []
     for level in range(1, desc.num_levels + 1):
-        got = model.run_network(x, level).astype(np.float64)
         with torch.no_grad():
             want = ref.resize_bilinear(net(t, level=level), (h, w), desc.resize)[0, 0].numpy()
-        abs_err = float(np.abs(got - want).max())
-        rel_err = float((np.abs(got - want) / np.maximum(np.abs(want), 1e-12)).max())
-        worst = max(worst, abs_err)
-        flag = "" if abs_err <= args.tolerance else "  ABOVE TOLERANCE"
-        print(
-            f"{level:5d}  {abs_err:11.3e}  {rel_err:11.3e}  "
-            f"[{want.min():.4f}, {want.max():.4f}]{flag}"
-        )
+        row = f"{level:5d}  "
+        for conv, m in models.items():
+            got = m.run_network(x, level).astype(np.float64)
+            abs_err = float(np.abs(got - want).max())
+            rel_err = float((np.abs(got - want) / np.maximum(np.abs(want), 1e-12)).max())
+            limit = args.tolerance or (1e-5 if conv == "im2col" else 1e-4)
+            if abs_err > limit:
+                failed.append(f"level {level} {conv}: {abs_err:.3e} > {limit:g}")
+            row += f"{abs_err:12.3e}/{rel_err:.2e}"
+        print(row + f"   [{want.min():.4f}, {want.max():.4f}]")
         if args.layers:
-            layers = model.layers(x, level)
             with torch.no_grad():
                 reference = net.forward_layers(t, level)
+            all_layers = {conv: m.layers(x, level) for conv, m in models.items()}
             for name, value in reference.items():
                 r = value[0].permute(1, 2, 0).numpy()
-                e = np.abs(layers[name].astype(np.float64) - r)
-                rel = (e / np.maximum(np.abs(r), 1e-6)).max()
-                print(
-                    f"       {name:24s} {e.max():11.3e}  {rel:11.3e}  max |x| {np.abs(r).max():.3g}"
-                )
-    ok = worst <= args.tolerance
-    verdict = "OK" if ok else "FAIL"
-    print(f"{verdict}: worst max abs error {worst:.3e}, tolerance {args.tolerance:g}")
-    return 0 if ok else 1
+                cells = ""
+                for conv in models:
+                    e = np.abs(all_layers[conv][name].astype(np.float64) - r)
+                    cells += f"{e.max():12.3e}/{(e / np.maximum(np.abs(r), 1e-6)).max():.2e}"
+                print(f"    {name:24s}{cells}   max |x| {np.abs(r).max():.3g}")
+    for line in failed:
+        print("ABOVE TOLERANCE:", line)
+    print("OK" if not failed else "FAIL")
+    return 0 if not failed else 1
 
 
 if __name__ == "__main__":
