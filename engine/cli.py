@@ -52,7 +52,8 @@ def _read_image(path: str | None, sample: bool) -> tuple[np.ndarray, str]:
         raise SystemExit(f"cannot read image {path!r}: {e}") from None
 
 
-def _parse_size(text: str) -> tuple[int, int]:
+def parse_size(text: str) -> tuple[int, int]:
+    """An HxW argument (e.g. 256x512), for argparse: the CLI's and the tools'."""
     try:
         h, w = (int(v) for v in text.lower().split("x"))
     except ValueError:
@@ -71,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("-o", "--output", required=True, help="output .png (colour) or .npy (raw)")
     parser.add_argument("--weights", help="weights.bin (default: $PYDNET_WEIGHTS, then bundled)")
     parser.add_argument("--level", type=int, default=1, help="pyramid level 1 (best) .. 6")
-    parser.add_argument("--size", type=_parse_size, help="network input size HxW (default 256x512)")
+    parser.add_argument("--size", type=parse_size, help="network input size HxW (default 256x512)")
     parser.add_argument("--threads", type=int, help="threads (default: all cores)")
     parser.add_argument(
         "--timing", action="store_true", help="also time every level (median of 5 runs)"

@@ -26,15 +26,9 @@ import warnings
 
 import numpy as np
 
+from pydnet_engine.cli import parse_size
+
 PAUSE_S = 0.3  # between blocks: longer than the peers' thread-pool spin (libomp: 200 ms)
-
-
-def _parse_size(text: str) -> tuple[int, int]:
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"size must be HxW, got {text!r}") from None
-    return h, w
 
 
 # ----------------------------------------------------------------------------- workers
@@ -220,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("weights", help="weights.bin")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--levels", type=int, nargs="+", default=[1, 2, 3])
-    parser.add_argument("--size", type=_parse_size, default=(256, 512), help="HxW (256x512)")
+    parser.add_argument("--size", type=parse_size, default=(256, 512), help="HxW (256x512)")
     parser.add_argument("--blocks", type=int, default=8, help="blocks per runtime and level")
     parser.add_argument("--calls", type=int, default=5, help="timed calls per block")
     parser.add_argument(

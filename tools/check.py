@@ -20,6 +20,8 @@ import warnings
 
 import numpy as np
 
+from pydnet_engine.cli import parse_size
+
 
 def _load_image(path: str | None) -> tuple[np.ndarray, str]:
     if path is not None:
@@ -36,20 +38,12 @@ def _load_image(path: str | None) -> tuple[np.ndarray, str]:
         return (rng.random((256, 512, 3)) * 255).astype(np.uint8), "random noise (seed 0)"
 
 
-def _parse_size(text: str) -> tuple[int, int]:
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"size must be HxW, got {text!r}") from None
-    return h, w
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("checkpoint", help="PyTorch checkpoint (.pt) the weights came from")
     parser.add_argument("weights", help="weights.bin made from it by tools/convert.py")
     parser.add_argument("--image", help="input image (default: a scikit-image photograph)")
-    parser.add_argument("--size", type=_parse_size, help="network input HxW (default: nominal)")
+    parser.add_argument("--size", type=parse_size, help="network input HxW (default: nominal)")
     parser.add_argument("--layers", action="store_true", help="also compare every layer")
     parser.add_argument(
         "--tolerance", type=float, help="max abs error allowed (default 1e-5 im2col, 1e-4 others)"

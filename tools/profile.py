@@ -18,13 +18,7 @@ import warnings
 
 import numpy as np
 
-
-def _parse_size(text: str) -> tuple[int, int]:
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"size must be HxW, got {text!r}") from None
-    return h, w
+from pydnet_engine.cli import parse_size
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -32,7 +26,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("weights", help="weights.bin")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--level", type=int, default=1)
-    parser.add_argument("--size", type=_parse_size, default=(256, 512), help="HxW (256x512)")
+    parser.add_argument("--size", type=parse_size, default=(256, 512), help="HxW (256x512)")
     parser.add_argument("--repeats", type=int, default=30)
     args = parser.parse_args(argv)
 

@@ -171,7 +171,7 @@ int32_t pyd_conv3x3_winograd_run(int32_t m, int32_t ukernel, const pyd_conv3x3_s
                                  float *output, int32_t threads) {
     const pyd_gemm_ukernel *uk = pyd_gemm_ukernel_at(ukernel);
     if (uk == NULL || !pyd_isa_supported(uk->isa) || threads < 1 || (m != 4 && m != 6) ||
-        shape->stride != 1 || shape->in_format != PYD_INPUT_F32) {
+        shape->stride != 1 || shape->in_format != PYD_INPUT_F32 || shape->in_row_stride != 0) {
         return -1;
     }
     const size_t packed_floats =

@@ -6,7 +6,7 @@
  * concat is two producers writing disjoint channel ranges of one buffer).
  *
  * Each kernel family has a portable reference (`__scalar`); per-ISA variants are added beside it
- * in their own files and picked through pyd_kernel_table at load time.
+ * in their own files and picked at load time (src/dispatch.c).
  *
  * The declarations between the CDEF markers are also exposed to the tests through the Python
  * binding, so that each kernel is checked against an independent numpy reference.
@@ -151,7 +151,7 @@ void pyd_deconv2x2s2_worker(int32_t in_height, int32_t in_width, int32_t in_chan
 /* Winograd F(m, 3) layers: weights transformed in double at load (U = G w G^T) and packed per
  * frequency as [ceil(cout / nr)][cin][nr], then a zero row; scratch per thread for the block
  * buffers. The worker is called by every thread of a team, like pyd_conv3x3_worker, with the
- * layer's unpadded bias. Stride 1, float input only. */
+ * layer's unpadded bias. Stride 1, dense float rows (in_row_stride 0) only. */
 size_t pyd_wino_packed_floats(int32_t m, int32_t in_channels, int32_t out_channels, uint32_t nr);
 void pyd_wino_pack(int32_t m, int32_t in_channels, int32_t out_channels, uint32_t nr,
                    const float *weights_oihw, float *packed);

@@ -117,8 +117,8 @@ static inline void store_n(float *p, VEC v, size_t n) {
             const int32_t x0 = tile % tiles_x * (M) - s->pad_left;                                \
             const int inside = y0 >= 0 && x0 >= 0 && y0 + (A) <= s->in_height &&                  \
                                x0 + (A) <= s->in_width;                                           \
-            const float *base = input + (ptrdiff_t)y0 * (ptrdiff_t)row +                          \
-                                (ptrdiff_t)x0 * (ptrdiff_t)pixel;                                 \
+            /* an offset, not a pointer: the tile's corner may lie outside the input */           \
+            const ptrdiff_t base = (ptrdiff_t)y0 * (ptrdiff_t)row + (ptrdiff_t)x0 * (ptrdiff_t)pixel;\
             for (size_t c0 = 0; c0 < cin; c0 += VL) {                                             \
                 const size_t n = cin - c0 < VL ? cin - c0 : VL;                                   \
                 VEC tmp[A][A];                                                                    \
@@ -128,7 +128,7 @@ static inline void store_n(float *p, VEC v, size_t n) {
                         const int32_t iy = y0 + i, ix = x0 + j;                                   \
                         if (inside || (iy >= 0 && iy < s->in_height && ix >= 0 &&                 \
                                        ix < s->in_width)) {                                       \
-                            d[i] = load_n(base + (ptrdiff_t)i * (ptrdiff_t)row +                  \
+                            d[i] = load_n(input + base + (ptrdiff_t)i * (ptrdiff_t)row +          \
                                               (ptrdiff_t)j * (ptrdiff_t)pixel + (ptrdiff_t)c0,    \
                                           n);                                                     \
                         } else {                                                                  \
@@ -149,7 +149,7 @@ static inline void store_n(float *p, VEC v, size_t n) {
         }                                                                                         \
     }
 
-/* Output transform of m ([alpha^2][nt][ldm], ldm a multiple of VL) for tiles
+/* Output transform of m ([alpha^2][nt][ldm], columns past cout unwritten) for tiles
  * [first, first + count): bias, activation, and a store of the pixels inside the output. */
 #define DEFINE_OUTPUT(M, A, AT1D)                                                                 \
     void NAME(pyd_wino##M##_output)(const pyd_conv3x3_shape *s, const float *m, size_t ldm,       \
@@ -167,8 +167,8 @@ static inline void store_n(float *p, VEC v, size_t n) {
                 VEC tmp[M][A];                                                                    \
                 for (int j = 0; j < (A); j++) { /* columns */                                     \
                     VEC x[A], y[M];                                                               \
-                    for (int i = 0; i < (A); i++) {                                               \
-                        x[i] = VLOAD(m + ((size_t)(i * (A) + j) * nt + t) * ldm + c0);            \
+                    for (int i = 0; i < (A); i++) { /* lanes past cout were never written */   \
+                        x[i] = load_n(m + ((size_t)(i * (A) + j) * nt + t) * ldm + c0, n);        \
                     }                                                                             \
                     AT1D(x, y);                                                                   \
                     for (int i = 0; i < (M); i++) tmp[i][j] = y[i];                               \

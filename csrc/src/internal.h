@@ -59,13 +59,13 @@ void pyd_aligned_free(void *pointer);
 pydnet_status pyd_parse_model(const uint8_t *data, size_t size, pydnet_model *model,
                               pydnet_error *error);
 
-/* Output size and leading pad of a 3x3 convolution under a padding convention. */
 /* The best ISA this CPU supports, and the micro-kernel of an ISA for a layer width (dispatch.c). */
 int32_t pyd_best_isa(void);
 const pyd_gemm_ukernel *pyd_select_gemm(int32_t isa, int32_t out_channels);
 
 int32_t pyd_choose_winograd(const pydnet_model *m, const pyd_conv_layer *c);
 
+/* Output size and leading pad of a 3x3 convolution under a padding convention. */
 void pyd_conv3x3_geometry(int32_t in, int32_t stride, int32_t padding, int32_t *out,
                           int32_t *pad_before);
 

@@ -63,8 +63,9 @@ typedef struct expected_tensor {
     const uint8_t *data;
 } expected_tensor;
 
-static void expect_conv(expected_tensor *list, size_t *count, const char *layer, pyd_conv_layer *conv,
-                        uint32_t cin, uint32_t cout, int32_t stride, int32_t level) {
+/* Appends a layer's weight [d0, d1, k, k] and bias [bias_size] to the expected tensors. */
+static void expect_pair(expected_tensor *list, size_t *count, const char *layer, tensor_kind kind,
+                        uint32_t d0, uint32_t d1, uint32_t k, uint32_t bias_size) {
     expected_tensor *w = &list[(*count)++];
     expected_tensor *b = &list[(*count)++];
     memset(w, 0, sizeof *w);
@@ -72,39 +73,32 @@ static void expect_conv(expected_tensor *list, size_t *count, const char *layer,
     snprintf(w->name, NAME_SIZE, "%.32s.weight", layer);
     snprintf(b->name, NAME_SIZE, "%.32s.bias", layer);
     w->ndim = 4;
-    w->shape[0] = cout;
-    w->shape[1] = cin;
-    w->shape[2] = 3;
-    w->shape[3] = 3;
-    w->kind = CONV_WEIGHT;
+    w->shape[0] = d0;
+    w->shape[1] = d1;
+    w->shape[2] = k;
+    w->shape[3] = k;
+    w->kind = kind;
     b->ndim = 1;
-    b->shape[0] = cout;
-    b->kind = CONV_BIAS;
-    w->conv = b->conv = conv;
+    b->shape[0] = bias_size;
+    b->kind = kind == CONV_WEIGHT ? CONV_BIAS : DECONV_BIAS;
+}
+
+/* A 3x3 convolution: Conv2d weights [cout, cin, 3, 3]. */
+static void expect_conv(expected_tensor *list, size_t *count, const char *layer, pyd_conv_layer *conv,
+                        uint32_t cin, uint32_t cout, int32_t stride, int32_t level) {
+    expect_pair(list, count, layer, CONV_WEIGHT, cout, cin, 3, cout);
+    list[*count - 2].conv = list[*count - 1].conv = conv;
     conv->in_channels = (int32_t)cin;
     conv->out_channels = (int32_t)cout;
     conv->stride = stride;
     conv->level = level;
 }
 
+/* A 2x2 stride-2 transposed convolution: ConvTranspose2d weights [cin, cout, 2, 2]. */
 static void expect_deconv(expected_tensor *list, size_t *count, const char *layer,
                           pyd_deconv_layer *deconv, uint32_t cin, uint32_t cout) {
-    expected_tensor *w = &list[(*count)++];
-    expected_tensor *b = &list[(*count)++];
-    memset(w, 0, sizeof *w);
-    memset(b, 0, sizeof *b);
-    snprintf(w->name, NAME_SIZE, "%.32s.weight", layer);
-    snprintf(b->name, NAME_SIZE, "%.32s.bias", layer);
-    w->ndim = 4;
-    w->shape[0] = cin;
-    w->shape[1] = cout;
-    w->shape[2] = 2;
-    w->shape[3] = 2;
-    w->kind = DECONV_WEIGHT;
-    b->ndim = 1;
-    b->shape[0] = cout;
-    b->kind = DECONV_BIAS;
-    w->deconv = b->deconv = deconv;
+    expect_pair(list, count, layer, DECONV_WEIGHT, cin, cout, 2, cout);
+    list[*count - 2].deconv = list[*count - 1].deconv = deconv;
     deconv->in_channels = (int32_t)cin;
     deconv->out_channels = (int32_t)cout;
 }
@@ -340,7 +334,8 @@ static size_t packed_conv_floats(const pyd_conv_layer *c) {
 /* Packs every layer (a weight tensor and its bias, adjacent in the list) into one arena. */
 static pydnet_status pack_tensors(pydnet_model *m, expected_tensor *list, size_t count,
                                   pydnet_error *error) {
-    size_t arena_floats = 0, scratch_floats = 0;
+    uint64_t arena_floats = 0; /* 64-bit, checked below: a 32-bit target must not wrap */
+    size_t scratch_floats = 0;
     for (size_t i = 0; i + 1 < count; i += 2) {
         const expected_tensor *w = &list[i];
         if (w->kind == CONV_WEIGHT) {
@@ -358,13 +353,18 @@ static pydnet_status pack_tensors(pydnet_model *m, expected_tensor *list, size_t
         const size_t both = (size_t)(element_count(w) + element_count(&list[i + 1]));
         scratch_floats = both > scratch_floats ? both : scratch_floats;
     }
-    m->arena = pyd_aligned_alloc(arena_floats * sizeof(float));
+    if (arena_floats > SIZE_MAX / sizeof(float)) {
+        return pyd_set_error(error, PYDNET_ERROR_OUT_OF_MEMORY,
+                             "%llu floats of packed weights do not fit this target",
+                             (unsigned long long)arena_floats);
+    }
+    m->arena = pyd_aligned_alloc((size_t)arena_floats * sizeof(float));
     float *scratch = malloc(scratch_floats * sizeof(float));
     if (m->arena == NULL || scratch == NULL) {
         free(scratch);
         return pyd_set_error(error, PYDNET_ERROR_OUT_OF_MEMORY,
-                             "out of memory allocating %zu bytes of weights",
-                             arena_floats * sizeof(float));
+                             "out of memory allocating %llu bytes of weights",
+                             (unsigned long long)arena_floats * sizeof(float));
     }
     float *next = m->arena;
     pydnet_status status = PYDNET_OK;

@@ -97,6 +97,8 @@ pydnet_status pydnet_load_from_memory(const void *data, size_t size, const pydne
         opts = *options;
     }
     if (opts.threads < 0 || opts.threads > 1024) {
+        /* (libgomp itself exits the process if it cannot create the threads asked for: keep the
+         * count to what the machine can run.) */
         return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
                              "threads is %d; use 0 for all cores or 1..1024", (int)opts.threads);
     }
@@ -243,20 +245,24 @@ void pyd_conv3x3_geometry(int32_t in, int32_t stride, int32_t padding, int32_t *
 
 /* Byte offsets of every buffer of one forward pass, inside one workspace block. */
 typedef struct plan {
-    size_t concat[PYDNET_MAX_LEVELS + 1];   /* features of level i and, beside them, the upsampled
+    uint64_t concat[PYDNET_MAX_LEVELS + 1]; /* features of level i and, beside them, the upsampled
                                                decoder output of level i + 1 */
     int32_t concat_stride[PYDNET_MAX_LEVELS + 1];
-    size_t temp[2];                         /* ping-pong buffers for the other layer outputs */
-    size_t scratch;                         /* im2col panels, one per thread */
-    size_t scratch_per_thread;              /* floats */
-    size_t head;                            /* the level's disparity before the resize */
-    size_t input;                           /* the resized frame, when it is not at network size */
-    size_t total;
+    uint64_t temp[2];                       /* ping-pong buffers for the other layer outputs */
+    uint64_t scratch;                       /* im2col panels, one per thread */
+    uint64_t scratch_per_thread;            /* floats */
+    uint64_t head;                          /* the level's disparity before the resize */
+    uint64_t input;                         /* the resized frame, when it is not at network size */
+    uint64_t total;
 } plan;
 
-static size_t align_up(size_t n) { return (n + PYD_ALIGNMENT - 1) / PYD_ALIGNMENT * PYD_ALIGNMENT; }
+/* Plan sizes are computed in 64 bits and checked against SIZE_MAX before use, so a large input
+ * on a 32-bit target fails instead of wrapping (64-bit targets cannot reach the limit). */
+static uint64_t align_up(uint64_t n) {
+    return (n + PYD_ALIGNMENT - 1) / PYD_ALIGNMENT * PYD_ALIGNMENT;
+}
 
-static size_t max_size(size_t a, size_t b) { return a > b ? a : b; }
+static uint64_t max_size(uint64_t a, uint64_t b) { return a > b ? a : b; }
 
 static size_t conv_scratch(const pyd_conv_layer *c) {
     return c->winograd ? pyd_wino_scratch_floats(c->winograd, c->in_channels, c->out_channels,
@@ -288,21 +294,21 @@ static void make_plan(const pydnet_model *m, int32_t height, int32_t width, int3
                       int with_input, plan *p) {
     const pydnet_info *d = &m->info;
     const int32_t levels = d->num_levels;
-    size_t temp_floats = 0, scratch = 0, at = 0;
+    uint64_t temp_floats = 0, scratch = 0, at = 0;
     memset(p, 0, sizeof *p);
     for (int32_t i = 1; i <= levels; i++) {
-        const size_t pixels = (size_t)(height >> i) * (size_t)(width >> i);
+        const uint64_t pixels = (uint64_t)(height >> i) * (uint64_t)(width >> i);
         const int32_t c = d->encoder_channels[i - 1];
         /* Only a level whose decoder runs, below the top, receives upsampled channels. */
         p->concat_stride[i] = c + (i >= level && i < levels ? d->upsampler_channels : 0);
         p->concat[i] = at;
-        at += align_up(pixels * (size_t)p->concat_stride[i] * sizeof(float));
-        temp_floats = max_size(temp_floats, pixels * (size_t)c);
+        at += align_up(pixels * (uint64_t)p->concat_stride[i] * sizeof(float));
+        temp_floats = max_size(temp_floats, pixels * (uint64_t)c);
         scratch = max_size(scratch, conv_scratch(&m->encoder[i - 1][0]));
         scratch = max_size(scratch, conv_scratch(&m->encoder[i - 1][1]));
         if (i >= level) {
             for (int j = 0; j < 4; j++) {
-                temp_floats = max_size(temp_floats, pixels * (size_t)d->decoder_channels[j]);
+                temp_floats = max_size(temp_floats, pixels * (uint64_t)d->decoder_channels[j]);
                 scratch = max_size(scratch, conv_scratch(&m->decoder[i - 1][j]));
             }
             if (i > level) {
@@ -318,12 +324,12 @@ static void make_plan(const pydnet_model *m, int32_t height, int32_t width, int3
         at += align_up(temp_floats * sizeof(float));
     }
     p->scratch = at;
-    at += p->scratch_per_thread * (size_t)m->threads * sizeof(float);
+    at += p->scratch_per_thread * (uint64_t)m->threads * sizeof(float);
     p->head = at;
-    at += align_up((size_t)(height >> level) * (size_t)(width >> level) * sizeof(float));
+    at += align_up((uint64_t)(height >> level) * (uint64_t)(width >> level) * sizeof(float));
     p->input = at;
     if (with_input) {
-        at += align_up((size_t)height * (size_t)width * 3 * sizeof(float));
+        at += align_up((uint64_t)height * (uint64_t)width * 3 * sizeof(float));
     }
     p->total = at;
 }
@@ -353,8 +359,8 @@ typedef struct run_context {
     const observer *observer;
 } run_context;
 
-static float *buffer_at(const run_context *rc, size_t offset) {
-    return (float *)(void *)(rc->base + offset);
+static float *buffer_at(const run_context *rc, uint64_t offset) {
+    return (float *)(void *)(rc->base + (size_t)offset);
 }
 
 /* The end of a layer: every thread waits for every other, then the observer sees the result. */
@@ -412,8 +418,6 @@ static void run_conv(const run_context *rc, int thread, int threads, const pyd_c
     end_layer(rc, thread, &e);
 }
 
-/* The whole forward pass, run by every thread of one OpenMP team: one fork per inference and a
- * barrier between layers, instead of a fork and join per layer. */
 /* The internal format of a frame's pixel format. */
 static int32_t input_format(int32_t format) {
     return format == PYDNET_FORMAT_RGB_U8   ? PYD_INPUT_RGB_U8
@@ -440,6 +444,8 @@ typedef struct network_input {
     float *resized;                     /* then data == resized */
 } network_input;
 
+/* The whole forward pass, run by every thread of one OpenMP team: one fork per inference and a
+ * barrier between layers, instead of a fork and join per layer. */
 static void forward(const run_context *rc, const network_input *input, int32_t height,
                     int32_t width, int32_t level, float *disparity, int32_t out_height,
                     int32_t out_width) {
@@ -557,6 +563,10 @@ static pydnet_status check_frame(const pydnet_frame *f, pydnet_error *error) {
                              (int)f->height, (int)f->width, 4 * MAX_IMAGE_SIDE);
     }
     const size_t element = frame_element_size(f);
+    if ((uintptr_t)f->data % element != 0) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                             "float frame data must be aligned to 4 bytes");
+    }
     const int64_t row_bytes = (int64_t)f->width * 3 * (int64_t)element;
     if (f->row_stride != 0 && (f->row_stride < row_bytes || f->row_stride % (int64_t)element)) {
         return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
@@ -638,15 +648,21 @@ static pydnet_status run(const pydnet_model *model, pydnet_workspace *workspace,
     const int resize = frame->height != height || frame->width != width;
     plan p;
     make_plan(model, height, width, level, resize, &p);
+    if (p.total > SIZE_MAX) {
+        return pyd_set_error(error, PYDNET_ERROR_OUT_OF_MEMORY,
+                             "a %llu-byte workspace does not fit this target's address space",
+                             (unsigned long long)p.total);
+    }
     if (workspace->capacity < p.total) {
-        void *grown = pyd_aligned_alloc(p.total);
+        void *grown = pyd_aligned_alloc((size_t)p.total);
         if (grown == NULL) {
             return pyd_set_error(error, PYDNET_ERROR_OUT_OF_MEMORY,
-                                 "out of memory allocating a %zu-byte workspace", p.total);
+                                 "out of memory allocating a %llu-byte workspace",
+                                 (unsigned long long)p.total);
         }
         pyd_aligned_free(workspace->buffer);
         workspace->buffer = grown;
-        workspace->capacity = p.total;
+        workspace->capacity = (size_t)p.total;
     }
     const run_context rc = {model, workspace->buffer, &p, obs};
     network_input input = {frame->data, input_format(frame->format), frame_row_elements(frame),
@@ -734,7 +750,10 @@ size_t pydnet_workspace_size(const pydnet_model *model, int32_t level, int32_t n
     }
     plan p;
     make_plan(model, net_height, net_width, level, 1, &p);
-    return p.total + PYD_ALIGNMENT; /* room to align a buffer of any alignment */
+    if (p.total > SIZE_MAX - PYD_ALIGNMENT) {
+        return 0;
+    }
+    return (size_t)p.total + PYD_ALIGNMENT; /* room to align a buffer of any alignment */
 }
 
 pydnet_status pydnet_infer_frame_in_buffer(const pydnet_model *model, void *buffer,
@@ -825,21 +844,29 @@ pydnet_status pydnet_profile(const pydnet_model *model, pydnet_workspace *worksp
                              const float *image, int32_t height, int32_t width, int32_t level,
                              int32_t repeats, pydnet_layer_profile *rows, int32_t max_rows,
                              int32_t *row_count, double *total_median_ms, pydnet_error *error) {
-    if (rows == NULL || row_count == NULL || total_median_ms == NULL || max_rows < 0 ||
-        repeats < 1 || repeats > 100000) {
+    if ((rows == NULL && max_rows > 0) || row_count == NULL || total_median_ms == NULL ||
+        max_rows < 0 || repeats < 1 || repeats > 100000) {
         return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
-                             "rows, row_count and total_median_ms must not be NULL, max_rows >= 0 "
-                             "and repeats 1..100000");
+                             "row_count and total_median_ms must not be NULL, rows only when "
+                             "max_rows is 0, max_rows >= 0 and repeats 1..100000");
     }
-    /* Layers of one pass: 12 per level of the encoder, 4 per decoder, the upsamplers, the head
-     * and the resize. */
-    const int32_t levels = model != NULL ? model->info.num_levels : 0;
+    pydnet_status status = model == NULL ? pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                                                         "model must not be NULL")
+                                         : check_level(model, level, error);
+    if (status == PYDNET_OK) {
+        status = check_image_size(model, height, width, error);
+    }
+    if (status != PYDNET_OK) {
+        return status;
+    }
+    /* Layers of one pass: 2 per level in the encoder, 4 per decoder run, the upsamplers between
+     * them, the head and the resize. */
+    const int32_t levels = model->info.num_levels;
     const int32_t layers = 2 * levels + 5 * (levels - level + 1) - 1 + 2;
-    const size_t out_floats = (size_t)(height > 0 ? height : 1) * (size_t)(width > 0 ? width : 1);
+    const size_t out_floats = (size_t)height * (size_t)width;
     float *out = malloc(out_floats * sizeof(float));
-    double *times = malloc(((size_t)repeats * (size_t)(layers > 0 ? layers : 1) + (size_t)repeats) *
-                           sizeof(double));
-    pydnet_layer_profile *all = calloc((size_t)(layers > 0 ? layers : 1), sizeof *all);
+    double *times = malloc(((size_t)repeats * (size_t)layers + (size_t)repeats) * sizeof(double));
+    pydnet_layer_profile *all = calloc((size_t)layers, sizeof *all);
     if (out == NULL || times == NULL || all == NULL) {
         free(out);
         free(times);
@@ -847,13 +874,10 @@ pydnet_status pydnet_profile(const pydnet_model *model, pydnet_workspace *worksp
         return pyd_set_error(error, PYDNET_ERROR_OUT_OF_MEMORY, "out of memory");
     }
     const pydnet_frame frame = float_frame(image, height, width);
-    pydnet_status status = check_image_size(model, height, width, error);
     profile_state ps = {all, times, 0, layers, 0, 0.0};
     const observer obs = {record_layer, &ps, 0};
     /* One warm-up pass grows the workspace and the caches. */
-    if (status == PYDNET_OK) {
-        status = run(model, workspace, &frame, height, width, level, out, height, width, NULL, error);
-    }
+    status = run(model, workspace, &frame, height, width, level, out, height, width, NULL, error);
     for (int32_t r = 0; r < repeats && status == PYDNET_OK; r++) {
         ps.repeat = r;
         ps.layer = 0;
@@ -899,9 +923,11 @@ pydnet_status pydnet_resize_image(const float *src, int32_t src_height, int32_t 
         return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT, "src and dst must not be NULL");
     }
     if (src_height <= 0 || src_width <= 0 || dst_height <= 0 || dst_width <= 0 || channels <= 0 ||
-        channels > 4096) {
+        channels > 4096 || src_height > 4 * MAX_IMAGE_SIDE || src_width > 4 * MAX_IMAGE_SIDE ||
+        dst_height > 4 * MAX_IMAGE_SIDE || dst_width > 4 * MAX_IMAGE_SIDE) {
         return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
-                             "sizes must be positive (src %dx%d, dst %dx%d, %d channels)",
+                             "sizes must be positive, at most 65536 a side and 4096 channels "
+                             "(src %dx%d, dst %dx%d, %d channels)",
                              (int)src_height, (int)src_width, (int)dst_height, (int)dst_width,
                              (int)channels);
     }
