@@ -347,9 +347,7 @@ class Model:
         if not isinstance(x, np.ndarray) or x.dtype != np.float32 or x.ndim != 3 or x.shape[2] != 3:
             raise InvalidInputError("the network input must be a float32 HxWx3 array")
         self.network_size(x.shape[:2])
-        if not np.isfinite(x).all():
-            raise InvalidInputError("the network input has NaN or infinite values")
-        return np.ascontiguousarray(x)
+        return np.ascontiguousarray(x)  # NaN and infinity are refused by the C library
 
     def _run(
         self,

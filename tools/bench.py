@@ -56,8 +56,12 @@ def _level_module(weights: str, level: int, size: tuple[int, int]):
 
 def _runner(kind: str, spec: dict):
     """A function level -> (run() -> output HxW) for one runtime, set up in the worker. A kind
-    "engine@N" is the engine at N threads (for the thread scaling, in the same run)."""
+    "engine@N:CONV" is the engine at N threads with convolution algorithm CONV (both optional),
+    to compare thread counts and algorithms in the same run."""
     threads, size, levels = spec["threads"], spec["size"], spec["levels"]
+    conv = None
+    if ":" in kind:
+        kind, conv = kind.split(":")
     if "@" in kind:
         kind, count = kind.split("@")
         threads = int(count)
@@ -69,10 +73,10 @@ def _runner(kind: str, spec: dict):
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", pydnet_engine.UntrainedModelWarning)
-            model = pydnet_engine.load(spec["weights"], threads=threads)
+            model = pydnet_engine.load(spec["weights"], threads=threads, conv=conv)
         for level in levels:
             runs[level] = lambda level=level: model.run_network(x, level)
-        return runs, f"pydnet_engine {pydnet_engine.__version__} (isa {model.isa})"
+        return runs, f"pydnet_engine {pydnet_engine.__version__} (isa {model.isa}, {model.conv})"
     if kind == "torch":
         import torch
 
@@ -199,7 +203,7 @@ def _export_peers(weights: str, levels, size, x_path: str, tmp: str, kinds: list
 def _available(kind: str) -> bool:
     import importlib.util
 
-    kind = kind.split("@")[0]
+    kind = kind.split(":")[0].split("@")[0]
     needs = {
         "engine": ["pydnet_engine"],
         "torch": ["torch"],
@@ -219,13 +223,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--calls", type=int, default=5, help="timed calls per block")
     parser.add_argument(
         "--runtimes", nargs="+", default=["engine", "torch", "onnxruntime", "ncnn"],
-        help="engine, torch, onnxruntime, ncnn, or engine@N: the engine at N threads",
+        help="engine, torch, onnxruntime, ncnn, or engine@N:CONV: the engine at N threads and/or "
+        "with convolution algorithm CONV (im2col, winograd, winograd4, winograd6, auto)",
     )  # fmt: skip
     args = parser.parse_args(argv)
     for kind in args.runtimes:
-        base, _, count = kind.partition("@")
-        if base not in ("engine", "torch", "onnxruntime", "ncnn") or (
-            count and (base != "engine" or not count.isdigit() or int(count) < 1)
+        head, _, conv = kind.partition(":")
+        base, _, count = head.partition("@")
+        engine_ok = base == "engine" or not (count or conv)
+        if (
+            base not in ("engine", "torch", "onnxruntime", "ncnn")
+            or not engine_ok
+            or (count and (not count.isdigit() or int(count) < 1))
+            or (conv and conv not in ("im2col", "winograd", "winograd4", "winograd6", "auto"))
         ):
             parser.error(f"unknown runtime {kind!r}")
     if args.threads < 1 or args.blocks < 1 or args.calls < 1:
@@ -309,14 +319,27 @@ def _measure(kinds, skipped, spec, args) -> int:
         print(f"  {kind:12s} {versions[kind]}")
     if skipped:
         print(f"  not run (not installed or failed): {', '.join(skipped)}")
-    header = "level " + "".join(f"{k:>13s}" for k in kinds)
-    header += "".join(f"{'engine/' + k:>19s}" for k in kinds if k != "engine")
-    print(header + "   (median ms; ratio < 1: engine faster)")
+    width = max(13, *(len(k) + 2 for k in kinds))
+    engines = [k for k in kinds if k.startswith("engine")]
+    peers = [k for k in kinds if not k.startswith("engine")]
+    print("median ms:")
+    print("level " + "".join(f"{k:>{width}s}" for k in kinds))
+    med = {(k, lv): 1e3 * statistics.median(times[(k, lv)]) for k in kinds for lv in args.levels}
     for level in args.levels:
-        med = {k: 1e3 * statistics.median(times[(k, level)]) for k in kinds}
-        row = f"{level:5d} " + "".join(f"{med[k]:13.2f}" for k in kinds)
-        row += "".join(f"{med['engine'] / med[k]:19.3f}" for k in kinds if k != "engine")
-        print(row)
+        print(f"{level:5d} " + "".join(f"{med[(k, level)]:{width}.2f}" for k in kinds))
+    pairs = [(e, o) for e in engines for o in kinds if o != e and (o in peers or e == "engine")]
+    if pairs:
+        print("ratios (< 1: the first is faster):")
+        print(
+            "level "
+            + "".join(f"{e + '/' + o:>{max(width, len(e) + len(o) + 3)}s}" for e, o in pairs)
+        )
+        for level in args.levels:
+            cells = "".join(
+                f"{med[(e, level)] / med[(o, level)]:{max(width, len(e) + len(o) + 3)}.3f}"
+                for e, o in pairs
+            )
+            print(f"{level:5d} {cells}")
     print("max abs difference of each output from the engine's:")
     for kind in kinds:
         if kind != "engine":

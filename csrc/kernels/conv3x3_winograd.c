@@ -9,8 +9,9 @@
 
 #include "kernels.h"
 
-/* Floats of one thread's block buffers: about 1 MiB, half of this machine's 2 MiB L2. */
-#define BLOCK_FLOATS (256u * 1024u)
+/* Floats of one thread's block buffers: 512 KiB, a quarter of this machine's 2 MiB L2 (1 MiB
+ * measured no faster on PyD-Net's layers, and it is workspace memory). */
+#define BLOCK_FLOATS (128u * 1024u)
 
 /* The kernel transforms G (alpha x 3) of F(4,3) and F(6,3), for the points of
  * winograd_transforms.inc. Applied in double at load and rounded once. */

@@ -50,6 +50,7 @@ void pyd_deconv2x2s2(int32_t in_height, int32_t in_width, int32_t in_channels, i
                      const float *input, const float *packed, const float *bias,
                      int32_t out_channels, int32_t out_stride, float *output, int32_t activation,
                      float alpha, int32_t threads) {
+    (void)threads; /* used by OpenMP alone */
 #pragma omp parallel num_threads(threads)
     pyd_deconv2x2s2_worker(in_height, in_width, in_channels, in_stride, input, packed, bias,
                            out_channels, out_stride, output, activation, alpha, PYD_THREAD_ID(),

@@ -17,6 +17,7 @@ void pyd_sigmoid_head_worker(const float *input, int32_t height, int32_t width,
 
 void pyd_sigmoid_head(const float *input, int32_t height, int32_t width, int32_t in_stride,
                       float scale, float *output, int32_t threads) {
+    (void)threads; /* used by OpenMP alone */
 #pragma omp parallel num_threads(threads)
     pyd_sigmoid_head_worker(input, height, width, in_stride, scale, output, PYD_THREAD_ID(),
                             PYD_TEAM_SIZE());

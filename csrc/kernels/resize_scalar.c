@@ -20,29 +20,37 @@ static void source_coord(int32_t d, int32_t in, int32_t out, int32_t mode, int32
     *frac = src - (float)lo;
 }
 
+/* Columns whose source coordinates are computed at once, on the stack, then reused by every row
+ * of the thread's share (they do not depend on the row). */
+#define COLUMN_CHUNK 256
+
 void pyd_resize_bilinear_worker(const float *src, int32_t src_height, int32_t src_width,
                                 int32_t channels, float *dst, int32_t dst_height,
                                 int32_t dst_width, int32_t mode, int thread, int threads) {
     const size_t c = (size_t)channels;
     size_t begin, end;
     pyd_share((size_t)dst_height, thread, threads, &begin, &end);
-    for (size_t y = begin; y < end; y++) {
-        int32_t y0, y1;
-        float fy;
-        source_coord((int32_t)y, src_height, dst_height, mode, &y0, &y1, &fy);
-        const float *r0 = src + (size_t)y0 * (size_t)src_width * c;
-        const float *r1 = src + (size_t)y1 * (size_t)src_width * c;
-        float *out = dst + (size_t)y * (size_t)dst_width * c;
-        for (int32_t x = 0; x < dst_width; x++) {
-            int32_t x0, x1;
-            float fx;
-            source_coord(x, src_width, dst_width, mode, &x0, &x1, &fx);
-            for (size_t ch = 0; ch < c; ch++) {
-                const float top = r0[(size_t)x0 * c + ch] +
-                                  (r0[(size_t)x1 * c + ch] - r0[(size_t)x0 * c + ch]) * fx;
-                const float bottom = r1[(size_t)x0 * c + ch] +
-                                     (r1[(size_t)x1 * c + ch] - r1[(size_t)x0 * c + ch]) * fx;
-                out[(size_t)x * c + ch] = top + (bottom - top) * fy;
+    for (int32_t x_begin = 0; x_begin < dst_width; x_begin += COLUMN_CHUNK) {
+        const int32_t n = dst_width - x_begin < COLUMN_CHUNK ? dst_width - x_begin : COLUMN_CHUNK;
+        int32_t x0[COLUMN_CHUNK], x1[COLUMN_CHUNK];
+        float fx[COLUMN_CHUNK];
+        for (int32_t i = 0; i < n; i++) {
+            source_coord(x_begin + i, src_width, dst_width, mode, &x0[i], &x1[i], &fx[i]);
+        }
+        for (size_t y = begin; y < end; y++) {
+            int32_t y0, y1;
+            float fy;
+            source_coord((int32_t)y, src_height, dst_height, mode, &y0, &y1, &fy);
+            const float *r0 = src + (size_t)y0 * (size_t)src_width * c;
+            const float *r1 = src + (size_t)y1 * (size_t)src_width * c;
+            float *out = dst + (y * (size_t)dst_width + (size_t)x_begin) * c;
+            for (int32_t i = 0; i < n; i++) {
+                const size_t a = (size_t)x0[i] * c, b = (size_t)x1[i] * c;
+                for (size_t ch = 0; ch < c; ch++) {
+                    const float top = r0[a + ch] + (r0[b + ch] - r0[a + ch]) * fx[i];
+                    const float bottom = r1[a + ch] + (r1[b + ch] - r1[a + ch]) * fx[i];
+                    out[(size_t)i * c + ch] = top + (bottom - top) * fy;
+                }
             }
         }
     }
@@ -51,6 +59,7 @@ void pyd_resize_bilinear_worker(const float *src, int32_t src_height, int32_t sr
 void pyd_resize_bilinear(const float *src, int32_t src_height, int32_t src_width, int32_t channels,
                          float *dst, int32_t dst_height, int32_t dst_width, int32_t mode,
                          int32_t threads) {
+    (void)threads; /* used by OpenMP alone */
 #pragma omp parallel num_threads(threads)
     pyd_resize_bilinear_worker(src, src_height, src_width, channels, dst, dst_height, dst_width,
                                mode, PYD_THREAD_ID(), PYD_TEAM_SIZE());

@@ -252,7 +252,7 @@ typedef struct plan {
     uint64_t scratch;                       /* im2col panels, one per thread */
     uint64_t scratch_per_thread;            /* floats */
     uint64_t head;                          /* the level's disparity before the resize */
-    uint64_t input;                         /* the resized frame, when it is not at network size */
+    uint64_t input;                         /* the resized frame (inside temp[1]) */
     uint64_t total;
 } plan;
 
@@ -273,9 +273,10 @@ static size_t conv_scratch(const pyd_conv_layer *c) {
 /* The algorithm of a layer: 0 (im2col) or m of Winograd F(m, 3). Stride-2 layers use im2col.
  * The automatic rule comes from per-layer measurements of the three algorithms on this engine
  * (tools/profile.py with $PYDNET_CONV, 2 threads, AVX-512, 256x512 input): Winograd needs enough
- * tiles to amortise its transforms, so maps under 16 pixels a side (at the model's nominal input)
- * keep im2col; F(4,3) is fastest from 16 to 64 a side, F(6,3) (fewer, larger tiles) by a few
- * percent from 128. Forced Winograd takes F(6,3) from 96 a side, else F(4,3). */
+ * tiles to amortise its transforms, and its weights take 4x (F(4,3)) or 7x (F(6,3)) the memory.
+ * Maps under 32 pixels a side (at the model's nominal input) keep im2col (at 16 it was at most
+ * 10% slower and 4x smaller); F(4,3) is fastest from 32 to 64 a side, F(6,3) (fewer, larger
+ * tiles) by a few percent from 128. Forced Winograd takes F(6,3) from 96 a side, else F(4,3). */
 int32_t pyd_choose_winograd(const pydnet_model *m, const pyd_conv_layer *c) {
     if (c->stride != 1 || m->conv == PYDNET_CONV_IM2COL) {
         return 0;
@@ -286,7 +287,7 @@ int32_t pyd_choose_winograd(const pydnet_model *m, const pyd_conv_layer *c) {
     case PYDNET_CONV_WINOGRAD_F4: return 4;
     case PYDNET_CONV_WINOGRAD_F6: return 6;
     case PYDNET_CONV_WINOGRAD: return side >= 96 ? 6 : 4;
-    default: return side >= 96 ? 6 : side >= 16 ? 4 : 0;
+    default: return side >= 96 ? 6 : side >= 32 ? 4 : 0;
     }
 }
 
@@ -294,7 +295,9 @@ static void make_plan(const pydnet_model *m, int32_t height, int32_t width, int3
                       int with_input, plan *p) {
     const pydnet_info *d = &m->info;
     const int32_t levels = d->num_levels;
-    uint64_t temp_floats = 0, scratch = 0, at = 0;
+    /* temp[0] takes the conv{i}a outputs and decoder layers 0 and 2, temp[1] layers 1 and 3 and,
+     * before any decoder runs, the resized frame: each is sized by what it holds. */
+    uint64_t temp_floats[2] = {0, 0}, scratch = 0, at = 0;
     memset(p, 0, sizeof *p);
     for (int32_t i = 1; i <= levels; i++) {
         const uint64_t pixels = (uint64_t)(height >> i) * (uint64_t)(width >> i);
@@ -303,12 +306,13 @@ static void make_plan(const pydnet_model *m, int32_t height, int32_t width, int3
         p->concat_stride[i] = c + (i >= level && i < levels ? d->upsampler_channels : 0);
         p->concat[i] = at;
         at += align_up(pixels * (uint64_t)p->concat_stride[i] * sizeof(float));
-        temp_floats = max_size(temp_floats, pixels * (uint64_t)c);
+        temp_floats[0] = max_size(temp_floats[0], pixels * (uint64_t)c);
         scratch = max_size(scratch, conv_scratch(&m->encoder[i - 1][0]));
         scratch = max_size(scratch, conv_scratch(&m->encoder[i - 1][1]));
         if (i >= level) {
             for (int j = 0; j < 4; j++) {
-                temp_floats = max_size(temp_floats, pixels * (uint64_t)d->decoder_channels[j]);
+                temp_floats[j % 2] =
+                    max_size(temp_floats[j % 2], pixels * (uint64_t)d->decoder_channels[j]);
                 scratch = max_size(scratch, conv_scratch(&m->decoder[i - 1][j]));
             }
             if (i > level) {
@@ -318,19 +322,19 @@ static void make_plan(const pydnet_model *m, int32_t height, int32_t width, int3
             }
         }
     }
+    if (with_input) {
+        temp_floats[1] = max_size(temp_floats[1], (uint64_t)height * (uint64_t)width * 3);
+    }
     p->scratch_per_thread = align_up(scratch * sizeof(float)) / sizeof(float);
     for (int t = 0; t < 2; t++) {
         p->temp[t] = at;
-        at += align_up(temp_floats * sizeof(float));
+        at += align_up(temp_floats[t] * sizeof(float));
     }
+    p->input = p->temp[1];
     p->scratch = at;
     at += p->scratch_per_thread * (uint64_t)m->threads * sizeof(float);
     p->head = at;
     at += align_up((uint64_t)(height >> level) * (uint64_t)(width >> level) * sizeof(float));
-    p->input = at;
-    if (with_input) {
-        at += align_up((uint64_t)height * (uint64_t)width * 3 * sizeof(float));
-    }
     p->total = at;
 }
 

@@ -1,0 +1,254 @@
+# The standalone build of the C library, its CLI and its tests (no Python needed).
+#
+#   make -C csrc                         build/libpydnet.a, build/libpydnet.so, build/include/pydnet.h,
+#                                        build/pydnet (the CLI)
+#   make -C csrc tests                   build the test programs (build/tests/)
+#   make -C csrc test                    build and run the C tests (under qemu when cross-compiling)
+#   make -C csrc CC=aarch64-linux-gnu-gcc BUILD=build/aarch64 test
+#                                        cross-compile for AArch64 (NEON kernels) and test under qemu
+#   make -C csrc SANITIZE=address,undefined BUILD=build/asan test
+#                                        the tests under AddressSanitizer + UBSan (gcc or clang)
+#   make -C csrc fuzz-run FUZZ_SECONDS=60
+#                                        libFuzzer on pydnet_load_from_memory (clang; ASan + UBSan)
+#   make -C csrc examples                csrc/examples/ linked against the static library
+#   make -C csrc install PREFIX=/usr/local [DESTDIR=...]
+#   make -C csrc clean
+#
+# Variables: CC, AR, BUILD (output folder, default build), OPENMP=0 (build without OpenMP),
+# WERROR=1 (warnings are errors), SANITIZE=list (-fsanitize=list), CFLAGS / LDFLAGS (appended),
+# RUN (how to run target binaries; defaults to qemu-ARCH -L /usr/TRIPLET for a foreign target),
+# FUZZ_CC (clang), FUZZ_SECONDS, PREFIX, DESTDIR.
+#
+# The library's sources and per-file ISA flags come from sources.mk, which the Python build reads
+# too: a source added there is built here with no change to this file.
+
+include sources.mk
+
+BUILD ?= build
+OPENMP ?= 1
+WERROR ?= 0
+SANITIZE ?=
+PREFIX ?= /usr/local
+FUZZ_CC ?= clang
+FUZZ_SECONDS ?= 60
+FUZZ_MAX_LEN ?= 65536
+
+# The target, from the compiler itself, so that CC=aarch64-linux-gnu-gcc needs nothing else.
+TRIPLET := $(shell $(CC) -dumpmachine)
+ifeq ($(TRIPLET),)
+$(error cannot run '$(CC) -dumpmachine': is CC=$(CC) installed?)
+endif
+ARCH := $(firstword $(subst -, ,$(TRIPLET)))
+HOST_ARCH := $(shell uname -m)
+
+ifeq ($(ARCH),x86_64)
+ISA_SOURCES := $(PYDNET_SOURCES_X86_64)
+else ifeq ($(ARCH),aarch64)
+ISA_SOURCES := $(PYDNET_SOURCES_AARCH64)
+else
+ISA_SOURCES :=
+endif
+LIB_SOURCES := $(PYDNET_SOURCES) $(ISA_SOURCES)
+
+# A cross compiler's archiver (aarch64-linux-gnu-ar) when there is one.
+ifeq ($(origin AR),default)
+ifneq ($(ARCH),$(HOST_ARCH))
+AR := $(or $(shell command -v $(TRIPLET)-ar 2>/dev/null),ar)
+endif
+endif
+
+# Run target binaries natively, or under qemu-user for another architecture.
+ifneq ($(ARCH),$(HOST_ARCH))
+RUN ?= qemu-$(ARCH) -L /usr/$(TRIPLET)
+else
+RUN ?=
+endif
+
+ifeq ($(OPENMP),1)
+OMP_FLAGS := -fopenmp
+else
+OMP_FLAGS := -Wno-unknown-pragmas
+endif
+WARN_FLAGS := -Wall -Wextra
+ifeq ($(WERROR),1)
+WARN_FLAGS += -Werror
+endif
+ifneq ($(SANITIZE),)
+SAN_FLAGS := -fsanitize=$(SANITIZE) -fno-sanitize-recover=all -fno-omit-frame-pointer -g
+else
+SAN_FLAGS :=
+endif
+
+# sources.mk's flags (-std=c11 -O3 -fvisibility=hidden), with OpenMP as chosen here.
+BASE_CFLAGS := $(filter-out -fopenmp,$(PYDNET_CFLAGS)) $(OMP_FLAGS) $(WARN_FLAGS) $(SAN_FLAGS)
+LIB_CFLAGS := $(BASE_CFLAGS) -fPIC -Iinclude -Ikernels
+TOOL_CFLAGS := $(BASE_CFLAGS) -Iinclude -Ikernels -Itests
+LINK_FLAGS := $(OMP_FLAGS) $(SAN_FLAGS) $(LDFLAGS)
+LIBS := -lm
+
+OBJ_DIR := $(BUILD)/obj
+LIB_OBJECTS := $(addprefix $(OBJ_DIR)/,$(LIB_SOURCES:.c=.o))
+STATIC_LIB := $(BUILD)/libpydnet.a
+SHARED_LIB := $(BUILD)/libpydnet.so
+HEADER := $(BUILD)/include/pydnet.h
+CLI := $(BUILD)/pydnet
+
+TEST_DIR := $(BUILD)/tests
+TEST_COMMON := tests/check.c tests/weights_gen.c
+TEST_BIN := $(TEST_DIR)/pydnet_tests
+NOALLOC_BIN := $(TEST_DIR)/test_noalloc
+MAKE_WEIGHTS := $(TEST_DIR)/make_weights
+TEST_DATA := $(abspath tests)
+NOALLOC_WRAP := -Wl,--wrap=malloc,--wrap=calloc,--wrap=realloc,--wrap=aligned_alloc,--wrap=posix_memalign,--wrap=free
+
+EXAMPLES := $(patsubst examples/%.c,$(BUILD)/examples/%,$(wildcard examples/*.c))
+
+# Every object depends on the configuration, so that changing CC, flags or OPENMP in the same
+# BUILD folder rebuilds everything instead of mixing objects.
+CONFIG := $(CC) $(TRIPLET) $(LIB_CFLAGS) $(CFLAGS)
+CONFIG_STAMP := $(BUILD)/config.stamp
+$(shell mkdir -p $(BUILD) && echo '$(CONFIG)' | cmp -s - $(CONFIG_STAMP) || echo '$(CONFIG)' > $(CONFIG_STAMP))
+
+.PHONY: all lib cli tests test test-c test-noalloc test-cli examples install uninstall clean \
+        fuzz fuzz-corpus fuzz-run sizes info
+.DEFAULT_GOAL := all
+
+all: lib cli
+
+lib: $(STATIC_LIB) $(SHARED_LIB) $(HEADER)
+
+cli: $(CLI)
+
+info:
+	@echo "CC=$(CC) target=$(TRIPLET) arch=$(ARCH) host=$(HOST_ARCH) RUN=$(RUN)"
+	@echo "library sources: $(LIB_SOURCES)"
+	@echo "ISA flags:$(foreach s,$(LIB_SOURCES),$(if $(PYDNET_FLAGS_$(basename $(notdir $(s)))), $(notdir $(s)): $(PYDNET_FLAGS_$(basename $(notdir $(s))));))"
+
+$(OBJ_DIR)/%.o: %.c $(CONFIG_STAMP)
+	@mkdir -p $(@D)
+	$(CC) $(LIB_CFLAGS) $(PYDNET_FLAGS_$(notdir $*)) $(CFLAGS) -MMD -MP -c $< -o $@
+
+$(STATIC_LIB): $(LIB_OBJECTS)
+	@rm -f $@
+	$(AR) rcs $@ $^
+
+$(SHARED_LIB): $(LIB_OBJECTS)
+	$(CC) -shared -Wl,-soname,libpydnet.so -o $@ $^ $(LINK_FLAGS) $(LIBS)
+
+$(HEADER): include/pydnet.h
+	@mkdir -p $(@D)
+	cp $< $@
+
+$(CLI): cli/pydnet.c $(STATIC_LIB) include/pydnet.h $(CONFIG_STAMP)
+	$(CC) $(TOOL_CFLAGS) $(CFLAGS) -o $@ $< $(STATIC_LIB) $(LINK_FLAGS) $(LIBS)
+
+# ---------------------------------------------------------------- tests
+
+TEST_HEADERS := tests/check.h tests/suites.h tests/weights_gen.h include/pydnet.h kernels/kernels.h \
+                kernels/kernels.inc
+
+tests: $(TEST_BIN) $(NOALLOC_BIN) $(MAKE_WEIGHTS)
+
+$(TEST_BIN): tests/test_main.c tests/test_kernels.c tests/test_model.c tests/test_errors.c \
+             $(TEST_COMMON) $(TEST_HEADERS) $(STATIC_LIB)
+	@mkdir -p $(@D)
+	$(CC) $(TOOL_CFLAGS) -DPYDNET_TEST_DATA='"$(TEST_DATA)"' $(CFLAGS) -o $@ \
+	  $(filter %.c,$^) $(STATIC_LIB) $(LINK_FLAGS) $(LIBS)
+
+$(NOALLOC_BIN): tests/test_noalloc.c $(TEST_COMMON) $(TEST_HEADERS) $(STATIC_LIB)
+	@mkdir -p $(@D)
+	$(CC) $(TOOL_CFLAGS) -DPYDNET_TEST_DATA='"$(TEST_DATA)"' $(CFLAGS) -o $@ \
+	  $(filter %.c,$^) $(STATIC_LIB) $(LINK_FLAGS) $(NOALLOC_WRAP) $(LIBS)
+
+$(MAKE_WEIGHTS): tests/make_weights.c tests/weights_gen.c tests/weights_gen.h $(CONFIG_STAMP)
+	@mkdir -p $(@D)
+	$(CC) $(TOOL_CFLAGS) $(CFLAGS) -o $@ $(filter %.c,$^) $(LINK_FLAGS) $(LIBS)
+
+# The three run one after the other (their outputs stay apart), after everything is built.
+test: tests $(CLI)
+	@$(MAKE) --no-print-directory test-c
+	@$(MAKE) --no-print-directory test-noalloc
+	@$(MAKE) --no-print-directory test-cli
+
+test-c: $(TEST_BIN)
+	OMP_WAIT_POLICY=passive $(RUN) $(TEST_BIN) --data $(TEST_DATA)
+
+# The allocation counter, then its control: measuring a path that allocates must fail.
+test-noalloc: $(NOALLOC_BIN)
+	OMP_WAIT_POLICY=passive $(RUN) $(NOALLOC_BIN)
+	@if OMP_WAIT_POLICY=passive $(RUN) $(NOALLOC_BIN) --control-fail > $(TEST_DIR)/noalloc-control.log 2>&1; then \
+	  echo "test_noalloc --control-fail passed: the allocation counter cannot fail"; exit 1; \
+	else echo "test_noalloc --control-fail fails as it must (the counter sees allocations)"; fi
+
+test-cli: $(CLI) $(MAKE_WEIGHTS)
+	RUN='$(RUN)' sh tests/cli_test.sh $(CLI) $(MAKE_WEIGHTS) $(TEST_DIR)/cli
+
+# ---------------------------------------------------------------- examples
+
+examples: $(EXAMPLES)
+
+$(BUILD)/examples/%: examples/%.c $(STATIC_LIB) include/pydnet.h $(CONFIG_STAMP)
+	@mkdir -p $(@D)
+	$(CC) $(TOOL_CFLAGS) $(CFLAGS) -o $@ $< $(STATIC_LIB) $(LINK_FLAGS) $(LIBS)
+
+# ---------------------------------------------------------------- install
+
+# pkg-config's Libs.private is what a static link needs besides the library.
+install: lib cli
+	install -d $(DESTDIR)$(PREFIX)/lib $(DESTDIR)$(PREFIX)/include $(DESTDIR)$(PREFIX)/bin \
+	  $(DESTDIR)$(PREFIX)/lib/pkgconfig
+	install -m 644 $(STATIC_LIB) $(DESTDIR)$(PREFIX)/lib/
+	install -m 755 $(SHARED_LIB) $(DESTDIR)$(PREFIX)/lib/
+	install -m 644 include/pydnet.h $(DESTDIR)$(PREFIX)/include/
+	install -m 755 $(CLI) $(DESTDIR)$(PREFIX)/bin/
+	printf '%s\n' 'prefix=$(PREFIX)' 'libdir=$${prefix}/lib' 'includedir=$${prefix}/include' '' \
+	  'Name: pydnet' 'Description: PyD-Net monocular depth inference on CPU' 'Version: 0.1.0' \
+	  'Cflags: -I$${includedir}' 'Libs: -L$${libdir} -lpydnet' \
+	  'Libs.private: $(if $(filter 1,$(OPENMP)),-fopenmp )-lm' \
+	  > $(DESTDIR)$(PREFIX)/lib/pkgconfig/pydnet.pc
+
+uninstall:
+	rm -f $(DESTDIR)$(PREFIX)/lib/libpydnet.a $(DESTDIR)$(PREFIX)/lib/libpydnet.so \
+	  $(DESTDIR)$(PREFIX)/include/pydnet.h $(DESTDIR)$(PREFIX)/lib/pkgconfig/pydnet.pc \
+	  $(DESTDIR)$(PREFIX)/bin/pydnet
+
+sizes: $(STATIC_LIB) $(SHARED_LIB) $(CLI)
+	@ls -l $(STATIC_LIB) $(SHARED_LIB) $(CLI) | awk '{print $$5, $$9}'
+
+# ---------------------------------------------------------------- fuzzing (clang, native only)
+
+FUZZ_DIR := $(BUILD)/fuzz
+FUZZ_SAN := -fsanitize=address,undefined -fno-sanitize-recover=all -fno-omit-frame-pointer -g
+FUZZ_CFLAGS := $(filter-out -fopenmp,$(PYDNET_CFLAGS)) -Wno-unknown-pragmas $(WARN_FLAGS) $(FUZZ_SAN) \
+               -Iinclude -Ikernels
+FUZZ_OBJECTS := $(addprefix $(FUZZ_DIR)/obj/,$(LIB_SOURCES:.c=.o))
+
+$(FUZZ_DIR)/obj/%.o: %.c
+	@mkdir -p $(@D)
+	$(FUZZ_CC) $(FUZZ_CFLAGS) -fsanitize=fuzzer-no-link $(PYDNET_FLAGS_$(notdir $*)) -MMD -MP \
+	  -c $< -o $@
+
+$(FUZZ_DIR)/fuzz_load: fuzz/fuzz_load.c $(FUZZ_OBJECTS) include/pydnet.h
+	$(FUZZ_CC) $(FUZZ_CFLAGS) -fsanitize=fuzzer -Iinclude -o $@ $< $(FUZZ_OBJECTS) -lm
+
+$(FUZZ_DIR)/make_corpus: fuzz/make_corpus.c tests/weights_gen.c tests/weights_gen.h
+	@mkdir -p $(@D)
+	$(FUZZ_CC) -std=c11 -O2 $(WARN_FLAGS) -Itests -o $@ $(filter %.c,$^) -lm
+
+fuzz: $(FUZZ_DIR)/fuzz_load $(FUZZ_DIR)/make_corpus
+
+fuzz-corpus: $(FUZZ_DIR)/make_corpus
+	@rm -rf $(FUZZ_DIR)/seeds && mkdir -p $(FUZZ_DIR)/seeds $(FUZZ_DIR)/corpus
+	$(FUZZ_DIR)/make_corpus $(FUZZ_DIR)/seeds
+
+# libFuzzer exits non-zero on a crash, a sanitizer report, a leak or a timeout; the reproducer is
+# written to $(FUZZ_DIR)/crash-*.
+fuzz-run: fuzz fuzz-corpus
+	$(FUZZ_DIR)/fuzz_load -max_total_time=$(FUZZ_SECONDS) -max_len=$(FUZZ_MAX_LEN) -timeout=20 \
+	  -rss_limit_mb=2048 -print_final_stats=1 -dict=fuzz/weights.dict \
+	  -artifact_prefix=$(FUZZ_DIR)/ $(FUZZ_DIR)/corpus $(FUZZ_DIR)/seeds
+
+clean:
+	rm -rf $(BUILD)
+
+-include $(LIB_OBJECTS:.o=.d) $(FUZZ_OBJECTS:.o=.d)
