@@ -15,10 +15,8 @@ confirm the kernels' own reading of the spec.
 from __future__ import annotations
 
 import math
-import re
 import warnings
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -40,27 +38,10 @@ ACTIVATIONS = [(NONE, 0.5), (LEAKY, 0.2), (LEAKY, 0.37)]
 ACT_IDS = ["none", "leaky0.2", "leaky0.37"]
 
 
-KERNELS_H = Path(__file__).resolve().parents[1] / "csrc" / "kernels" / "kernels.h"
-
-# The binding exposes one of two conv entry points: the single im2col kernel with caller-packed
-# weights and caller scratch (pyd_conv3x3_im2col), or one run per GEMM micro-kernel of the build's
-# kernel list (pyd_conv3x3_run, with pyd_gemm_ukernel_*). The tests drive whichever is built.
-HAS_IM2COL = hasattr(lib, "pyd_conv3x3_im2col")
-HAS_UKERNELS = hasattr(lib, "pyd_conv3x3_run")
-assert HAS_IM2COL or HAS_UKERNELS, "no 3x3 convolution entry point in the binding"
-
-
-def _panel_pixels() -> int:
-    """PYD_IM2COL_PANEL_PIXELS from kernels.h (outside the cffi region), for the im2col kernel."""
-    match = re.search(r"#define\s+PYD_IM2COL_PANEL_PIXELS\s+(\d+)", KERNELS_H.read_text())
-    return int(match.group(1)) if match else 32
-
-
 @dataclass(frozen=True)
 class ConvKernel:
-    """One way of running a 3x3 convolution: its name, micro-kernel index (-1 for the im2col
-    entry point) and the tile it works in: mr output pixels (the panel for im2col) by nr output
-    channels (0: no channel tiling)."""
+    """One GEMM micro-kernel of the build: its name, index in the kernel list, and tile of mr
+    output pixels by nr output channels."""
 
     name: str
     index: int
@@ -70,8 +51,6 @@ class ConvKernel:
 
 
 def _conv_kernels() -> list[ConvKernel]:
-    if not HAS_UKERNELS:
-        return [ConvKernel("im2col", -1, _panel_pixels(), 0, True)]
     kernels = []
     for i in range(lib.pyd_gemm_ukernel_count()):
         kernels.append(
@@ -238,23 +217,7 @@ def run_conv3x3(
     outbuf = sentinel_buffer(lead + pixels * out_stride + tail)
     weights = np.ascontiguousarray(w, np.float32)
     bias = np.ascontiguousarray(b, np.float32)
-    if kernel.index < 0:
-        packed = sentinel_buffer(9 * cin * cout)
-        lib.pyd_conv3x3_pack_weights(cin, cout, fptr(weights), fptr(packed))
-        assert not is_sentinel(packed).any(), "pack_weights left part of its output unwritten"
-        per_thread = lib.pyd_conv3x3_scratch_floats(shape)
-        assert per_thread >= 1
-        scratch = sentinel_buffer(threads * per_thread)  # NaN: reading unwritten scratch shows
-        lib.pyd_conv3x3_im2col(
-            shape,
-            fptr(inbuf, in_offset),
-            fptr(packed),
-            fptr(bias),
-            fptr(outbuf, lead + out_offset),
-            fptr(scratch),
-            threads,
-        )
-    elif winograd:
+    if winograd:
         status = lib.pyd_conv3x3_winograd_run(
             winograd, kernel.index, shape, fptr(inbuf, in_offset), fptr(weights), fptr(bias),
             fptr(outbuf, lead + out_offset), threads,
@@ -360,7 +323,6 @@ WINOGRAD_SIZES = [(1, 1), (2, 3), (4, 4), (5, 7), (6, 6), (7, 13), (12, 12), (13
 WINOGRAD_CHANNELS = [(1, 1), (3, 7), (8, 8), (16, 16), (17, 33), (24, 96)]
 
 
-@pytest.mark.skipif(not hasattr(lib, "pyd_conv3x3_winograd_run"), reason="no Winograd here")
 @pytest.mark.parametrize("m", [4, 6])
 @pytest.mark.parametrize("kernel", KERNEL_PARAMS)
 @pytest.mark.parametrize("h,w", WINOGRAD_SIZES, ids=[f"{h}x{w}" for h, w in WINOGRAD_SIZES])
@@ -375,7 +337,6 @@ def test_winograd_sweep(kernel, m, h, w):
         check_conv(kernel, x, wt, b, 1, "torch", activation, alpha, winograd=m)
 
 
-@pytest.mark.skipif(not hasattr(lib, "pyd_conv3x3_winograd_run"), reason="no Winograd here")
 @pytest.mark.parametrize("m", [4, 6])
 def test_winograd_error_is_bounded(m):
     """The largest error of Winograd, relative to the direct-convolution tolerance, over whole
@@ -396,7 +357,6 @@ def test_winograd_error_is_bounded(m):
     assert WINOGRAD_ERROR_FACTOR[m] / 10 < worst < WINOGRAD_ERROR_FACTOR[m], worst
 
 
-@pytest.mark.skipif(not hasattr(lib, "pyd_conv3x3_winograd_run"), reason="no Winograd here")
 def test_winograd_refuses_what_it_cannot_run():
     kernel = next(k for k in CONV_KERNELS if k.supported)
     shape = ffi.new("pyd_conv3x3_shape *")
@@ -555,28 +515,6 @@ def test_conv3x3_leaky_alpha_extremes(kernel, alpha):
         assert np.array_equal(a, n)
 
 
-@pytest.mark.skipif(not HAS_IM2COL, reason="the im2col entry point is not in this build")
-def test_conv3x3_scratch_size():
-    """The scratch size is that of one panel of patches per thread and grows with in_channels."""
-    shape = ffi.new("pyd_conv3x3_shape *")
-    shape.in_height = shape.in_width = shape.out_height = shape.out_width = 7
-    for cin in (1, 5, 24):
-        shape.in_channels = shape.in_stride = cin
-        shape.out_channels = shape.out_stride = 4
-        assert lib.pyd_conv3x3_scratch_floats(shape) >= _panel_pixels() * 9 * cin
-
-
-@pytest.mark.skipif(not HAS_IM2COL, reason="the im2col entry point is not in this build")
-def test_conv3x3_pack_weights_layout():
-    """packed[(ky * 3 + kx) * cin + ci][co] = w[co][ci][ky][kx], from kernels.h."""
-    cin, cout = 5, 7
-    w = np.arange(cout * cin * 9, dtype=np.float32).reshape(cout, cin, 3, 3)
-    packed = sentinel_buffer(9 * cin * cout)
-    lib.pyd_conv3x3_pack_weights(cin, cout, fptr(w), fptr(packed))
-    expected = w.transpose(2, 3, 1, 0).reshape(9 * cin, cout)
-    assert np.array_equal(packed.reshape(9 * cin, cout), expected)
-
-
 @pytest.mark.parametrize(
     "h,w,cin,cout,stride", [(9, 7, 3, 8, 1), (18, 17, 13, 7, 2), (2, 2, 5, 1, 2), (1, 7, 1, 16, 1)]
 )
@@ -689,7 +627,7 @@ DECONV_SIZES = [(1, 1), (1, 5), (2, 3), (7, 9), (16, 17)]
 DECONV_CHANNELS = [(1, 1), (3, 7), (8, 8), (13, 5), (17, 33)]
 
 
-DECONV_KERNELS = [pytest.param(None, id="reference"), *(KERNEL_PARAMS if HAS_UKERNELS else [])]
+DECONV_KERNELS = [pytest.param(None, id="reference"), *KERNEL_PARAMS]
 
 
 @pytest.mark.parametrize("kernel", DECONV_KERNELS)
@@ -1093,7 +1031,6 @@ UKERNEL_CASES = [
 ]
 
 
-@pytest.mark.skipif(not HAS_UKERNELS, reason="no micro-kernel list in this build")
 @pytest.mark.parametrize("activation,alpha", ACTIVATIONS[:2], ids=ACT_IDS[:2])
 @pytest.mark.parametrize("ukernel,mr,nr,k", UKERNEL_CASES)
 def test_gemm_ukernel(ukernel, mr, nr, k, activation, alpha):
@@ -1124,7 +1061,6 @@ def test_gemm_ukernel(ukernel, mr, nr, k, activation, alpha):
     assert_close(got, ref, dot_tolerance(absref, k), f"{ukernel.name} {mr}x{nr} k{k}")
 
 
-@pytest.mark.skipif(not HAS_UKERNELS, reason="no micro-kernel list in this build")
 def test_isa_queries():
     """The scalar reference is always there and runnable; an unknown ISA or index is refused."""
     names = [k.name for k in CONV_KERNELS]
@@ -1141,9 +1077,6 @@ def test_isa_queries():
 
 # Every function of the kernels' cffi region, in either build, and the tests that cover it.
 COVERED = {
-    "pyd_conv3x3_pack_weights": "test_conv3x3_pack_weights_layout",
-    "pyd_conv3x3_scratch_floats": "test_conv3x3_scratch_size",
-    "pyd_conv3x3_im2col": "test_conv3x3_sweep",
     "pyd_conv3x3_run": "test_conv3x3_sweep",
     "pyd_gemm_ukernel_run": "test_gemm_ukernel",
     "pyd_gemm_ukernel_count": "test_isa_queries",
