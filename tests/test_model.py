@@ -73,13 +73,23 @@ def test_network_matches_reference(pair, size, isa, conv):
         assert want.std() > 1e-3 and 0.0 < want.min() and want.max() < 0.3
 
 
-@pytest.mark.parametrize("conv", ["im2col", "winograd6", "winograd4"])
+PHOTO_CASES = [("im2col", None), ("winograd6", None), ("winograd4", None)] + [
+    ("winograd", isa)
+    for isa in ISAS  # F(6,3) on level 1, F(4,3) below, on each ISA's kernels
+]
+
+
+@pytest.mark.parametrize(
+    "conv,isa", PHOTO_CASES, ids=[f"{c}-{i or 'auto'}" for c, i in PHOTO_CASES]
+)
 @pytest.mark.parametrize("name", ["astronaut", "coffee", "motorcycle_left"])
-def test_photograph_resized_by_infer(pair, name, conv):
+def test_photograph_resized_by_infer(pair, name, conv, isa):
     """infer() on a real photograph at its own size: the image resized to 256x512 with the model's
     convention, the network, the disparity resized back, all against torch (float64)."""
     _, net, resize = pair
-    model = pydnet_engine.load_bytes(model_bytes(net.descriptor.padding, resize), conv=conv)
+    model = pydnet_engine.load_bytes(
+        model_bytes(net.descriptor.padding, resize), conv=conv, isa=isa
+    )
     tolerance = TOLERANCE if conv == "im2col" else WINOGRAD_TOLERANCE
     img = photograph(name)
     h, w = img.shape[:2]
