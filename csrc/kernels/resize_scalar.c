@@ -20,14 +20,26 @@ static void source_coord(int32_t d, int32_t in, int32_t out, int32_t mode, int32
     *frac = src - (float)lo;
 }
 
+/* One sample of a source: a float as it is, or an 8-bit value normalised to [0, 1] and, for BGR,
+ * read from the channel that makes the result RGB (8-bit sources have 3 channels). */
+static inline float sample(const void *src, size_t offset, size_t c, int32_t format) {
+    if (format == PYD_INPUT_F32) {
+        return ((const float *)src)[offset + c];
+    }
+    const size_t channel = format == PYD_INPUT_BGR_U8 ? 2 - c : c;
+    return (float)((const uint8_t *)src)[offset + channel] * (1.0f / 255.0f);
+}
+
 /* Columns whose source coordinates are computed at once, on the stack, then reused by every row
  * of the thread's share (they do not depend on the row). */
 #define COLUMN_CHUNK 256
 
-void pyd_resize_bilinear_worker(const float *src, int32_t src_height, int32_t src_width,
-                                int32_t channels, float *dst, int32_t dst_height,
-                                int32_t dst_width, int32_t mode, int thread, int threads) {
-    const size_t c = (size_t)channels;
+/* The rows of the thread's share of a bilinear resize from a source of `channels` interleaved
+ * values a pixel, rows row_stride elements apart, in a pyd_input_format, to floats. */
+static void resize_share(const void *src, int32_t src_height, int32_t src_width, size_t channels,
+                         size_t row_stride, int32_t format, float *dst, int32_t dst_height,
+                         int32_t dst_width, int32_t mode, int thread, int threads) {
+    const size_t c = channels;
     size_t begin, end;
     pyd_share((size_t)dst_height, thread, threads, &begin, &end);
     for (int32_t x_begin = 0; x_begin < dst_width; x_begin += COLUMN_CHUNK) {
@@ -41,19 +53,30 @@ void pyd_resize_bilinear_worker(const float *src, int32_t src_height, int32_t sr
             int32_t y0, y1;
             float fy;
             source_coord((int32_t)y, src_height, dst_height, mode, &y0, &y1, &fy);
-            const float *r0 = src + (size_t)y0 * (size_t)src_width * c;
-            const float *r1 = src + (size_t)y1 * (size_t)src_width * c;
+            const size_t r0 = (size_t)y0 * row_stride, r1 = (size_t)y1 * row_stride;
             float *out = dst + (y * (size_t)dst_width + (size_t)x_begin) * c;
             for (int32_t i = 0; i < n; i++) {
                 const size_t a = (size_t)x0[i] * c, b = (size_t)x1[i] * c;
                 for (size_t ch = 0; ch < c; ch++) {
-                    const float top = r0[a + ch] + (r0[b + ch] - r0[a + ch]) * fx[i];
-                    const float bottom = r1[a + ch] + (r1[b + ch] - r1[a + ch]) * fx[i];
+                    const float p00 = sample(src, r0 + a, ch, format);
+                    const float p01 = sample(src, r0 + b, ch, format);
+                    const float p10 = sample(src, r1 + a, ch, format);
+                    const float p11 = sample(src, r1 + b, ch, format);
+                    const float top = p00 + (p01 - p00) * fx[i];
+                    const float bottom = p10 + (p11 - p10) * fx[i];
                     out[(size_t)i * c + ch] = top + (bottom - top) * fy;
                 }
             }
         }
     }
+}
+
+void pyd_resize_bilinear_worker(const float *src, int32_t src_height, int32_t src_width,
+                                int32_t channels, float *dst, int32_t dst_height,
+                                int32_t dst_width, int32_t mode, int thread, int threads) {
+    resize_share(src, src_height, src_width, (size_t)channels,
+                 (size_t)src_width * (size_t)channels, PYD_INPUT_F32, dst, dst_height, dst_width,
+                 mode, thread, threads);
 }
 
 void pyd_resize_bilinear(const float *src, int32_t src_height, int32_t src_width, int32_t channels,
@@ -65,40 +88,10 @@ void pyd_resize_bilinear(const float *src, int32_t src_height, int32_t src_width
                                mode, PYD_THREAD_ID(), PYD_TEAM_SIZE());
 }
 
-/* One sample of a frame, normalised to [0, 1] and in RGB order. */
-static inline float frame_sample(const void *src, size_t offset, int32_t c, int32_t format) {
-    if (format == PYD_INPUT_F32) {
-        return ((const float *)src)[offset + (size_t)c];
-    }
-    const int32_t channel = format == PYD_INPUT_BGR_U8 ? 2 - c : c;
-    return (float)((const uint8_t *)src)[offset + (size_t)channel] * (1.0f / 255.0f);
-}
-
 void pyd_resize_frame_worker(const void *src, int32_t src_height, int32_t src_width,
                              int64_t row_stride, int32_t format, float *dst, int32_t dst_height,
                              int32_t dst_width, int32_t mode, int thread, int threads) {
     const size_t rs = row_stride > 0 ? (size_t)row_stride : (size_t)src_width * 3;
-    size_t begin, end;
-    pyd_share((size_t)dst_height, thread, threads, &begin, &end);
-    for (size_t y = begin; y < end; y++) {
-        int32_t y0, y1;
-        float fy;
-        source_coord((int32_t)y, src_height, dst_height, mode, &y0, &y1, &fy);
-        float *out = dst + y * (size_t)dst_width * 3;
-        for (int32_t x = 0; x < dst_width; x++) {
-            int32_t x0, x1;
-            float fx;
-            source_coord(x, src_width, dst_width, mode, &x0, &x1, &fx);
-            const size_t a = (size_t)y0 * rs + 3 * (size_t)x0, b = (size_t)y0 * rs + 3 * (size_t)x1;
-            const size_t c = (size_t)y1 * rs + 3 * (size_t)x0, d = (size_t)y1 * rs + 3 * (size_t)x1;
-            for (int32_t ch = 0; ch < 3; ch++) {
-                const float p00 = frame_sample(src, a, ch, format);
-                const float p01 = frame_sample(src, b, ch, format);
-                const float p10 = frame_sample(src, c, ch, format);
-                const float p11 = frame_sample(src, d, ch, format);
-                const float top = p00 + (p01 - p00) * fx, bottom = p10 + (p11 - p10) * fx;
-                out[(size_t)x * 3 + (size_t)ch] = top + (bottom - top) * fy;
-            }
-        }
-    }
+    resize_share(src, src_height, src_width, 3, rs, format, dst, dst_height, dst_width, mode,
+                 thread, threads);
 }
