@@ -39,6 +39,7 @@ class ModelInfo:
     output_scale: float
     input_size: tuple[int, int]
     untrained: bool
+    head: str  # "sigmoid" (PyD-Net) or "relu" (PyDNet2), see Descriptor
     tensor_count: int
     parameter_count: int
 
@@ -186,6 +187,7 @@ class Model:
             output_scale=float(info.output_scale),
             input_size=(info.input_height, info.input_width),
             untrained=bool(info.flags & lib.PYDNET_FLAG_UNTRAINED),
+            head="relu" if info.flags & lib.PYDNET_FLAG_RELU_HEAD else "sigmoid",
             tensor_count=info.tensor_count,
             parameter_count=info.parameter_count,
         )
@@ -198,7 +200,7 @@ class Model:
         return (
             f"<pydnet_engine.Model {self._source!r}: {i.num_levels} levels, "
             f"{i.parameter_count} parameters, padding={i.padding}, resize={i.resize}, "
-            f"input {i.input_size[0]}x{i.input_size[1]}, threads={self.threads}, "
+            f"head={i.head}, input {i.input_size[0]}x{i.input_size[1]}, threads={self.threads}, "
             f"isa={self.isa}, conv={self.conv}"
             f"{', UNTRAINED' if i.untrained else ''}>"
         )

@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .weights import PADDINGS, RESIZES, Descriptor, decode_weights, read_weights
+from .weights import HEADS, PADDINGS, RESIZES, Descriptor, decode_weights, read_weights
 
 __all__ = [
     "PyDNet",
@@ -93,10 +93,13 @@ class PyDNet(nn.Module):
         upsampler_channels: int = 8,
         leaky_alpha: float = 0.2,
         output_scale: float = 0.3,
+        head: str = "sigmoid",
     ) -> None:
         super().__init__()
         if padding not in PADDINGS:
             raise ValueError(f"padding must be one of {PADDINGS}, got {padding!r}")
+        if head not in HEADS:
+            raise ValueError(f"head must be one of {HEADS}, got {head!r}")
         encoder = tuple(int(c) for c in encoder_channels)
         decoder = tuple(int(c) for c in decoder_channels)
         if not encoder:
@@ -109,6 +112,7 @@ class PyDNet(nn.Module):
         self.upsampler_channels = int(upsampler_channels)
         self.leaky_alpha = float(leaky_alpha)
         self.output_scale = float(output_scale)
+        self.head = head
         self.num_levels = len(encoder)
         self.descriptor = None
 
@@ -130,6 +134,7 @@ class PyDNet(nn.Module):
             upsampler_channels=desc.upsampler_channels,
             leaky_alpha=desc.leaky_alpha,
             output_scale=desc.output_scale,
+            head=desc.head,
         )
         model.descriptor = desc
         return model
@@ -193,7 +198,10 @@ class PyDNet(nn.Module):
                 keep(f"L{k}.estimator.{name}", h)
             if k > level:
                 upsampled = keep(f"L{k}.upsampler", self._leaky(module.upsampler(h)))
-        disparity = self.output_scale * torch.sigmoid(h[:, 0:1])
+        if self.head == "relu":
+            disparity = self.output_scale * torch.relu(h[:, 0:1])
+        else:
+            disparity = self.output_scale * torch.sigmoid(h[:, 0:1])
         return keep(f"L{level}.disparity", disparity)
 
     def forward(self, x: Tensor, level: int = 1) -> Tensor:
@@ -227,6 +235,7 @@ class PyDNet(nn.Module):
             resize=resize,
             leaky_alpha=self.leaky_alpha,
             output_scale=self.output_scale,
+            head=self.head,
             input_height=input_height,
             input_width=input_width,
             untrained=untrained,

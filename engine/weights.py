@@ -20,6 +20,7 @@ import numpy as np
 
 __all__ = [
     "FORMAT_VERSION",
+    "HEADS",
     "MAGIC",
     "Descriptor",
     "TensorReport",
@@ -47,9 +48,13 @@ MAX_INPUT_SIZE = 16384
 NAME_SIZE = 48
 DTYPE_FLOAT32 = 1
 FLAG_UNTRAINED = 1
+FLAG_RELU_HEAD = 2
 
 PADDINGS = ("torch", "tf_same")
 RESIZES = ("half_pixel", "tf_legacy")
+# The disparity head on channel 0 of the last decoder layer: output_scale * sigmoid(x) (PyD-Net,
+# IROS 2018) or output_scale * max(x, 0) (PyDNet2, T-ITS, with output_scale 1).
+HEADS = ("sigmoid", "relu")
 
 # Preamble (bytes 0-31): magic, version, header_size, file_size, checksum, reserved.
 _PREAMBLE = struct.Struct("<8sIIQII")
@@ -85,7 +90,9 @@ class Descriptor:
     """The architecture of a PyD-Net model, as stored in the weights.bin header.
 
     The defaults are PyD-Net (IROS 2018). ``padding`` and ``resize`` select the conventions of
-    the framework the weights were trained with; ``untrained`` marks a random initialisation.
+    the framework the weights were trained with; ``untrained`` marks a random initialisation;
+    ``head`` is "sigmoid" (disparity = output_scale * sigmoid(x), PyD-Net) or "relu"
+    (output_scale * max(x, 0), PyDNet2).
     """
 
     num_levels: int = 6
@@ -99,6 +106,7 @@ class Descriptor:
     input_height: int = 256
     input_width: int = 512
     untrained: bool = False
+    head: str = "sigmoid"
 
     def __post_init__(self) -> None:
         # Accept lists and numpy integers, store plain tuples of int (hashable, comparable).
@@ -170,6 +178,8 @@ class Descriptor:
         if not isinstance(self.untrained, (bool, np.bool_)):
             raise ValueError(f"untrained must be a bool, got {self.untrained!r}")
         object.__setattr__(self, "untrained", bool(self.untrained))
+        if self.head not in HEADS:
+            raise ValueError(f"head must be one of {HEADS}, got {self.head!r}")
 
 
 def expected_shapes(desc: Descriptor) -> dict[str, tuple[int, ...]]:
@@ -342,7 +352,7 @@ def encode_weights(tensors: Mapping[str, object], desc: Descriptor) -> bytes:
         desc.output_scale,
         desc.input_height,
         desc.input_width,
-        FLAG_UNTRAINED if desc.untrained else 0,
+        (FLAG_UNTRAINED if desc.untrained else 0) | (FLAG_RELU_HEAD if desc.head == "relu" else 0),
         count,
         HEADER_SIZE,
     )
@@ -460,8 +470,10 @@ def decode_weights(
         raise _descriptor_error(f"padding is {padding}, must be 0 (torch) or 1 (tf_same)")
     if resize >= len(RESIZES):
         raise _descriptor_error(f"resize is {resize}, must be 0 (half_pixel) or 1 (tf_legacy)")
-    if flags & ~FLAG_UNTRAINED:
-        raise _descriptor_error(f"flags is 0x{flags:x}: only bit 0 (untrained) is defined")
+    if flags & ~(FLAG_UNTRAINED | FLAG_RELU_HEAD):
+        raise _descriptor_error(
+            f"flags is 0x{flags:x}: only bits 0 (untrained) and 1 (relu head) are defined"
+        )
     try:
         desc = Descriptor(
             num_levels=num_levels,
@@ -475,6 +487,7 @@ def decode_weights(
             input_height=height,
             input_width=width,
             untrained=bool(flags & FLAG_UNTRAINED),
+            head="relu" if flags & FLAG_RELU_HEAD else "sigmoid",
         )
     except ValueError as exc:
         raise _descriptor_error(f"bad descriptor: {exc}") from None

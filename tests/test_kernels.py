@@ -901,6 +901,30 @@ def test_sigmoid_head_limits():
     assert run_head(np.zeros((1, 1), np.float32), 1, 0.3, 1)[0, 0] == np.float32(0.15)
 
 
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("in_stride", [1, 8])
+@pytest.mark.parametrize("h,w", [(1, 1), (5, 7), (130, 131)])
+def test_relu_head(h, w, in_stride, threads):
+    """pyd_relu_head = scale * max(x, 0) on channel 0: one float32 product, so exact against
+    numpy's float32 product (and 0, not -0 or NaN, for every x <= 0 including -inf)."""
+    rng = np.random.default_rng(h * w + in_stride)
+    x = (rng.standard_normal((h, w)) * 3.0).astype(np.float32)
+    flat = x.reshape(-1)
+    n = min(flat.size, EXTREMES.size)
+    flat[:n] = np.clip(EXTREMES[:n], -np.inf, 1e30)  # 1e30 * 0.5: no overflow
+    scale = np.float32(0.5)
+    h_, w_ = x.shape
+    buf = np.full((h_, w_, in_stride), np.nan, dtype=np.float32)
+    buf[:, :, 0] = x
+    out = sentinel_buffer(h_ * w_ + 3)
+    lib.pyd_relu_head(fptr(buf), h_, w_, in_stride, float(scale), fptr(out), threads)
+    assert is_sentinel(out[h_ * w_ :]).all(), "written past the end of the output"
+    got = out[: h_ * w_].reshape(h_, w_)
+    ref = np.where(x > 0, x * scale, np.float32(0)).astype(np.float32)
+    assert np.array_equal(got, ref)
+    assert not np.signbit(got).any()
+
+
 # ------------------------------------------------------------------------------------------------
 # pydnet_resize_image: the public API's argument checks
 
@@ -1091,6 +1115,7 @@ COVERED = {
     "pyd_deconv2x2s2": "test_deconv2x2s2_sweep",
     "pyd_resize_bilinear": "test_resize_bilinear",
     "pyd_sigmoid_head": "test_sigmoid_head",
+    "pyd_relu_head": "test_relu_head",
 }
 
 

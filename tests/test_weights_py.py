@@ -335,7 +335,7 @@ def test_refuses_checksum(small_image: bytes) -> None:
         (100, 0xBF800000, "output_scale"),  # -1.0
         (104, 33, "input_height must be a positive multiple of 2\\*\\*num_levels = 8"),
         (108, 0, "input_width"),
-        (112, 2, "flags is 0x2"),
+        (112, 4, "flags is 0x4"),
         (116, 41, "tensor_count is 41, but this architecture has 40"),
         (120, 256, "tensor_table_offset is 256"),
     ],

@@ -80,7 +80,9 @@ typedef enum pydnet_conv {
     PYDNET_CONV_WINOGRAD_F6 = 4     /* Winograd F(6x6, 3x3) on every stride-1 layer */
 } pydnet_conv;
 
-#define PYDNET_FLAG_UNTRAINED 1
+/* pydnet_info.flags bits (docs/weights-format.md). */
+#define PYDNET_FLAG_UNTRAINED 1 /* a random initialisation, not a trained model */
+#define PYDNET_FLAG_RELU_HEAD 2 /* disparity = output_scale * relu(x), PyDNet2; else sigmoid */
 
 /* Pixel formats of an input frame (pydnet_frame). */
 typedef enum pydnet_pixel_format {
@@ -116,7 +118,7 @@ typedef struct pydnet_info {
     float output_scale;
     int32_t input_height;       /* the nominal input size the model was trained at */
     int32_t input_width;
-    uint32_t flags;             /* PYDNET_FLAG_UNTRAINED */
+    uint32_t flags;             /* PYDNET_FLAG_UNTRAINED, PYDNET_FLAG_RELU_HEAD */
     int32_t tensor_count;
     int64_t parameter_count;
 } pydnet_info;

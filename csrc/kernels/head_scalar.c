@@ -1,5 +1,5 @@
-/* The disparity head: scale * sigmoid of channel 0 only (channel 1, the right disparity, is used
- * in training alone). */
+/* The disparity heads, on channel 0 only (channel 1, the right disparity, is used in training
+ * alone): scale * sigmoid (PyD-Net, IROS 2018) and scale * relu (PyDNet2, T-ITS). */
 #include <math.h>
 
 #include "kernels.h"
@@ -21,4 +21,22 @@ void pyd_sigmoid_head(const float *input, int32_t height, int32_t width, int32_t
 #pragma omp parallel num_threads(threads)
     pyd_sigmoid_head_worker(input, height, width, in_stride, scale, output, PYD_THREAD_ID(),
                             PYD_TEAM_SIZE());
+}
+
+void pyd_relu_head_worker(const float *input, int32_t height, int32_t width, int32_t in_stride,
+                          float scale, float *output, int thread, int threads) {
+    size_t begin, end;
+    pyd_share((size_t)height * (size_t)width, thread, threads, &begin, &end);
+    for (size_t i = begin; i < end; i++) {
+        const float x = input[i * (size_t)in_stride];
+        output[i] = x > 0.0f ? scale * x : 0.0f;
+    }
+}
+
+void pyd_relu_head(const float *input, int32_t height, int32_t width, int32_t in_stride,
+                   float scale, float *output, int32_t threads) {
+    (void)threads; /* used by OpenMP alone */
+#pragma omp parallel num_threads(threads)
+    pyd_relu_head_worker(input, height, width, in_stride, scale, output, PYD_THREAD_ID(),
+                         PYD_TEAM_SIZE());
 }

@@ -104,6 +104,9 @@ void pyd_resize_bilinear(const float *src, int32_t src_height, int32_t src_width
  * channel 0 only. */
 void pyd_sigmoid_head(const float *input, int32_t height, int32_t width, int32_t in_stride,
                       float scale, float *output, int32_t threads);
+/* out = scale * max(input channel 0, 0): the PyDNet2 head (PYDNET_FLAG_RELU_HEAD). */
+void pyd_relu_head(const float *input, int32_t height, int32_t width, int32_t in_stride,
+                   float scale, float *output, int32_t threads);
 /* PYDNET_KERNELS_CDEF_END */
 
 /* GEMM micro-kernel contract (see pyd_gemm_ukernel_run): one MR x NR register tile. */
@@ -184,6 +187,8 @@ void pyd_resize_bilinear_worker(const float *src, int32_t src_height, int32_t sr
 void pyd_sigmoid_head_worker(const float *input, int32_t height, int32_t width,
                              int32_t in_stride, float scale, float *output, int thread,
                              int threads);
+void pyd_relu_head_worker(const float *input, int32_t height, int32_t width, int32_t in_stride,
+                          float scale, float *output, int thread, int threads);
 
 /* [begin, end) of thread `thread`'s share of n items split evenly among `threads`. */
 static inline void pyd_share(size_t n, int thread, int threads, size_t *begin, size_t *end) {

@@ -218,7 +218,7 @@ static pydnet_status parse_descriptor(const uint8_t *h, pydnet_info *d, pydnet_e
     d->input_height = (int32_t)ih;
     d->input_width = (int32_t)iw;
     d->flags = read_u32(h + 112);
-    if (d->flags & ~(uint32_t)PYDNET_FLAG_UNTRAINED) {
+    if (d->flags & ~(uint32_t)(PYDNET_FLAG_UNTRAINED | PYDNET_FLAG_RELU_HEAD)) {
         return pyd_set_error(error, PYDNET_ERROR_BAD_DESCRIPTOR, "unknown flags 0x%x",
                              (unsigned)d->flags);
     }

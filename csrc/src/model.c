@@ -527,10 +527,17 @@ static void forward(const run_context *rc, const network_input *input, int32_t h
     /* Head on channel 0 of the level's disp6 output (in temp1), then the resize to the output. */
     const int32_t h = height >> level, w = width >> level;
     float *head = buffer_at(rc, p->head);
-    pyd_sigmoid_head_worker(temp1, h, w, d->decoder_channels[3], d->output_scale, head, thread,
-                            threads);
+    const int relu_head = (d->flags & PYDNET_FLAG_RELU_HEAD) != 0;
+    if (relu_head) {
+        pyd_relu_head_worker(temp1, h, w, d->decoder_channels[3], d->output_scale, head, thread,
+                             threads);
+    } else {
+        pyd_sigmoid_head_worker(temp1, h, w, d->decoder_channels[3], d->output_scale, head,
+                                thread, threads);
+    }
     snprintf(name, sizeof name, "L%d.disparity", (int)level);
-    const layer_event e = {name, "sigmoid head", NULL, h, w, 1, 1, head, 0};
+    const layer_event e = {name, relu_head ? "relu head" : "sigmoid head", NULL, h, w, 1, 1, head,
+                           0};
     end_layer(rc, thread, &e);
     pyd_resize_bilinear_worker(head, h, w, 1, disparity, out_height, out_width, d->resize, thread,
                                threads);

@@ -64,6 +64,20 @@ ARCHS = {
         input_width=128,
         untrained=True,
     ),
+    "small_relu": Descriptor(
+        num_levels=4,
+        encoder_channels=(8, 13, 24, 35),
+        decoder_channels=(24, 17, 12, 8),
+        upsampler_channels=5,
+        padding="tf_same",
+        resize="tf_legacy",
+        leaky_alpha=0.2,
+        output_scale=1.0,
+        input_height=64,
+        input_width=128,
+        untrained=True,
+        head="relu",
+    ),
 }
 
 WEIGHTS_SEED = 1
@@ -77,6 +91,8 @@ RECORDS = [
     ("small", 4, None),
     ("small_tf", 2, None),
     ("small_tf", 3, (24, 40)),
+    ("small_relu", 1, None),
+    ("small_relu", 2, (24, 40)),
 ]
 
 

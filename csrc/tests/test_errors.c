@@ -277,7 +277,7 @@ static void test_bad_files(void) {
          "input size", 1},
         {"input_height too large", m_input_size, 2, PYDNET_ERROR_BAD_DESCRIPTOR, "input size", 1},
         {"input_width too large", m_input_size, 13, PYDNET_ERROR_BAD_DESCRIPTOR, "input size", 1},
-        {"unknown flags", m_u32, 112 * 1000 + 2, PYDNET_ERROR_BAD_DESCRIPTOR, "flags", 1},
+        {"unknown flags", m_u32, 112 * 1000 + 4, PYDNET_ERROR_BAD_DESCRIPTOR, "flags", 1},
         {"tensor_count + 1", m_tensor_count, 1, PYDNET_ERROR_BAD_DESCRIPTOR, "tensor_count", 1},
         {"tensor_count - 1", m_tensor_count, -1, PYDNET_ERROR_BAD_DESCRIPTOR, "tensor_count", 1},
         {"tensor_count huge", m_u32_big, 116, PYDNET_ERROR_BAD_DESCRIPTOR, "tensor_count", 1},

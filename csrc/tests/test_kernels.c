@@ -566,6 +566,28 @@ static void test_sigmoid_head(void) {
     free(ref);
 }
 
+static void test_relu_head(void) {
+    const int32_t h = 9, w = 11, stride = 3;
+    uint64_t state = 5;
+    float *in = xmalloc((size_t)h * w * stride * sizeof(float));
+    float *out = xmalloc((size_t)h * w * sizeof(float));
+    float *ref = xmalloc((size_t)h * w * sizeof(float));
+    fill_nan(in, (size_t)h * w * stride);
+    for (int32_t p = 0; p < h * w; p++) {
+        const float x = rand_uniform(&state, -2.0f, 2.0f);
+        in[(size_t)p * stride] = x;
+        ref[p] = x > 0.0f ? 0.75f * x : 0.0f; /* one rounding, as the kernel */
+    }
+    for (int32_t threads = 1; threads <= 2; threads++) {
+        fill_nan(out, (size_t)h * w);
+        pyd_relu_head(in, h, w, stride, 0.75f, out, threads);
+        CHECK_CLOSE(out, ref, (size_t)h * w, 0.0, "relu head");
+    }
+    free(in);
+    free(out);
+    free(ref);
+}
+
 const test_case kernel_tests[] = {
     {"ukernel_table", test_ukernel_table},
     {"gemm_ukernels", test_gemm_ukernels},
@@ -574,5 +596,6 @@ const test_case kernel_tests[] = {
     {"deconv2x2", test_deconv2x2},
     {"resize", test_resize},
     {"sigmoid_head", test_sigmoid_head},
+    {"relu_head", test_relu_head},
     {NULL, NULL},
 };

@@ -39,7 +39,8 @@ enum {
 
 /* The architectures the tests share with make_golden.py (by name): "pydnet" (IROS 2018),
  * "small" (4 levels with odd channel counts, torch / half_pixel, nominal 64x128), "small_tf"
- * (the same with tf_same / tf_legacy), and tiny ones for the fuzz corpus: "tiny1", "tiny2",
+ * (the same with tf_same / tf_legacy), "small_relu" (PyDNet2 conventions: tf_same, tf_legacy,
+ * relu head with output_scale 1), and tiny ones for the fuzz corpus: "tiny1", "tiny2",
  * "tiny3". Returns 0, or -1 for an unknown name. */
 int gen_arch_by_name(const char *name, gen_arch *arch);
 
