@@ -26,6 +26,7 @@ from pydnet_engine.weights import (  # noqa: E402
     encode_weights,
     expected_shapes,
     parameter_count,
+    random_state,
 )
 
 TOOL = Path(__file__).resolve().parents[1] / "tools" / "convert.py"
@@ -246,12 +247,49 @@ def test_cli_missing_checkpoint(tmp_path: Path) -> None:
     assert "no such checkpoint file" in result.stderr and "Traceback" not in result.stderr
 
 
-@pytest.mark.parametrize("size", ["100x512", "256", "256x512x3", "axb", "0x512"])
+@pytest.mark.parametrize("size", ["256", "256x512x3", "axb", "0x512"])
 def test_cli_bad_input_size(tmp_path: Path, size: str) -> None:
     result = _run(tmp_path / "ckpt.pt", tmp_path / "w.bin", "--input-size", size)
     assert result.returncode == 2
     assert "usage:" in result.stderr and "--input-size" in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_cli_input_size_not_a_multiple(tmp_path: Path, state_dict: OrderedDict) -> None:
+    """The multiple depends on the levels, which only the checkpoint says: checked after reading
+    it, with the same clear message, and nothing is written."""
+    torch.save(state_dict, tmp_path / "ckpt.pt")
+    result = _run(tmp_path / "ckpt.pt", tmp_path / "w.bin", "--input-size", "100x512")
+    assert result.returncode == 2
+    assert "input_height must be a positive multiple of 2**num_levels = 64" in result.stderr
+    assert "Traceback" not in result.stderr and not (tmp_path / "w.bin").exists()
+
+
+def test_architecture_read_from_the_checkpoint(tmp_path: Path) -> None:
+    """A 4-level model with its own channels and a relu head: convert.py reads the levels and
+    channels from the shapes, and the engine then matches the torch reference on it."""
+    model = PyDNet(encoder_channels=(16, 32, 64, 96), padding="tf_same", head="relu",
+                   output_scale=1.0)  # fmt: skip
+    desc0 = model.to_descriptor(input_height=128, input_width=256)
+    state = random_state(desc0, 0)
+    for name in state:  # a realistic range: disparities are fractions of the width, below ~0.3
+        if ".disp6." in name:
+            state[name] = state[name] * np.float32(0.05)
+    model.load_state_dict({k: torch.from_numpy(v) for k, v in state.items()})
+    torch.save(model.state_dict(), tmp_path / "ckpt.pt")
+    result = _run(tmp_path / "ckpt.pt", tmp_path / "w.bin", "--padding", "tf_same", "--head",
+                  "relu", "--input-size", "128x256")  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert "num_levels:         4" in result.stdout and "head:               relu" in result.stdout
+    desc, _ = decode_weights((tmp_path / "w.bin").read_bytes())
+    assert desc == model.to_descriptor(input_height=128, input_width=256)
+    x = torch.rand(1, 3, 128, 256)
+    with torch.no_grad():
+        ref = model.double()(x.double(), 2)[0, 0].numpy()
+    engine = pydnet_engine.load(tmp_path / "w.bin", threads=1)
+    got = engine.run_network(x[0].permute(1, 2, 0).numpy().copy(), 2, out_size=ref.shape)
+    assert 0.05 < float(ref.max()) < 1 and float(ref.min()) == 0.0  # the relu clips somewhere
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-5)
 
 
 def test_cli_help_mentions_default_resize() -> None:

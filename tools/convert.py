@@ -1,23 +1,27 @@
 #!/usr/bin/env python3
-"""Converts a PyTorch PyD-Net checkpoint to weights.bin (docs/weights-format.md).
+"""Converts a PyD-Net model to weights.bin (docs/weights-format.md).
 
-    python tools/convert.py ckpt.pt weights.bin [--padding torch|tf_same]
-        [--resize half_pixel|tf_legacy] [--input-size 256x512] [--untrained]
+    python tools/convert.py MODEL weights.bin [--padding torch|tf_same]
+        [--resize half_pixel|tf_legacy] [--head sigmoid|relu] [--input-size 256x512] [--untrained]
 
-Needs the package (pip install -e .) and PyTorch. Exit status: 0 on success, 2 for a bad
-argument or a checkpoint that cannot be converted, 1 if the output cannot be written.
+MODEL is one of:
+- a PyTorch checkpoint (.pt, .pth): a state_dict of pydnet_engine.torch_reference.PyDNet;
+- a TensorFlow 1 checkpoint of the authors' graphs, read without TensorFlow: its prefix (e.g.
+  checkpoint/IROS18/pydnet, the files pydnet.index and pydnet.data-00000-of-00001), its .index
+  file or its directory. The variant (IROS18 PyD-Net or PyDNet2) is read from the variables;
+- an ONNX graph (.onnx) of a PyD-Net-family network, e.g. exported from PyTorch (needs onnx).
+
+Needs the package (pip install -e .); PyTorch only for .pt files. Exit status: 0 on success, 2
+for a bad argument or a model that cannot be converted, 1 if the output cannot be written.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
-from pydnet_engine.convert import CheckpointError, convert_checkpoint
-from pydnet_engine.weights import Descriptor
-
-_MULTIPLE = 2 ** Descriptor().num_levels
-_DEFAULT_RESIZE = {"torch": "half_pixel", "tf_same": "tf_legacy"}
+from pydnet_engine.convert import CheckpointError, convert_checkpoint, convert_tf_checkpoint
 
 
 def _input_size(text: str) -> tuple[int, int]:
@@ -25,44 +29,54 @@ def _input_size(text: str) -> tuple[int, int]:
     if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
         raise argparse.ArgumentTypeError(f"expected HEIGHTxWIDTH, e.g. 256x512, got {text!r}")
     height, width = (int(p) for p in parts)
-    if height <= 0 or width <= 0 or height % _MULTIPLE or width % _MULTIPLE:
-        raise argparse.ArgumentTypeError(
-            f"height and width must be positive multiples of {_MULTIPLE}, got {height}x{width}"
-        )
-    return height, width
+    if height <= 0 or width <= 0:
+        raise argparse.ArgumentTypeError(f"height and width must be positive, got {text!r}")
+    return height, width  # the multiple of 2**num_levels is checked with the descriptor
 
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="convert.py",
-        description="Convert a PyTorch PyD-Net checkpoint (a state_dict of "
-        "pydnet_engine.torch_reference.PyDNet, bare or under 'state_dict' or 'model', with or "
-        "without a 'module.' prefix) to a weights.bin file.",
+        description="Convert a PyD-Net model to a weights.bin file: a PyTorch checkpoint (a "
+        "state_dict of pydnet_engine.torch_reference.PyDNet, bare or under 'state_dict' or "
+        "'model', with or without a 'module.' prefix), a TensorFlow 1 checkpoint of the authors' "
+        "graphs (its prefix, .index or directory; no TensorFlow needed), or an ONNX graph.",
     )
-    parser.add_argument("checkpoint", help="the PyTorch checkpoint (.pt, .pth)")
+    parser.add_argument(
+        "model", help="the model: ckpt.pt, a TensorFlow checkpoint prefix, or model.onnx"
+    )
     parser.add_argument("output", help="the weights.bin file to write (replaced atomically)")
     parser.add_argument(
         "--padding",
         choices=("torch", "tf_same"),
-        default="torch",
-        help="the convolution padding the weights were trained with: torch (pad 1 on every "
-        "side, the default) or tf_same (TensorFlow 'SAME', for weights ported from TensorFlow)",
+        default=None,
+        help="PyTorch checkpoints: the convolution padding the weights were trained with: torch "
+        "(pad 1 on every side, the default) or tf_same (TensorFlow 'SAME', for weights ported "
+        "from TensorFlow). TensorFlow checkpoints are always tf_same; ONNX graphs say theirs",
     )
     parser.add_argument(
         "--resize",
         choices=("half_pixel", "tf_legacy"),
         default=None,
-        help="the bilinear resize convention of the output: half_pixel (torch, "
-        "align_corners=False) or tf_legacy (TF1 resize_images). Default: half_pixel with "
+        help="PyTorch checkpoints: the bilinear resize convention of the output: half_pixel "
+        "(torch, align_corners=False) or tf_legacy (TF1 resize_images). Default: half_pixel with "
         "--padding torch, tf_legacy with --padding tf_same",
+    )
+    parser.add_argument(
+        "--head",
+        choices=("sigmoid", "relu"),
+        default=None,
+        help="the disparity head: sigmoid (0.3 * sigmoid, PyD-Net) or relu (no scale, PyDNet2). "
+        "Default: sigmoid for PyTorch checkpoints; for TensorFlow checkpoints the variant's "
+        "(relu for the 4-level PyDNet2, sigmoid otherwise)",
     )
     parser.add_argument(
         "--input-size",
         type=_input_size,
-        default=(256, 512),
+        default=None,
         metavar="HxW",
-        help=f"the nominal input size the model was trained at, multiples of {_MULTIPLE} "
-        "(default: 256x512)",
+        help="the nominal input size the model was trained at, multiples of 2**levels "
+        "(default: 256x512, or an ONNX graph's input size)",
     )
     parser.add_argument(
         "--untrained",
@@ -72,34 +86,76 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
-    resize = args.resize or _DEFAULT_RESIZE[args.padding]
+def _kind(path: str) -> str:
+    """'onnx', 'tensorflow' or 'torch', from the file name and what is next to it."""
+    from pydnet_engine.tf_checkpoint import TFCheckpointError, resolve_prefix
+
+    p = Path(path)
+    if p.suffix.lower() == ".onnx":
+        return "onnx"
+    if p.is_dir():
+        return "tensorflow"
     try:
-        desc = Descriptor(
-            padding=args.padding,
-            resize=resize,
-            input_height=args.input_size[0],
-            input_width=args.input_size[1],
+        prefix = resolve_prefix(p)
+    except TFCheckpointError:
+        return "tensorflow"  # converting it gives the reason
+    if Path(f"{prefix}.index").is_file() and not (p.is_file() and prefix == p):
+        return "tensorflow"
+    return "torch"
+
+
+def _convert(args: argparse.Namespace, kind: str):  # -> ConversionSummary
+    size = args.input_size or (256, 512)
+    if kind == "torch":
+        return convert_checkpoint(
+            args.model,
+            args.output,
+            padding=args.padding or "torch",
+            resize=args.resize,
+            head=args.head or "sigmoid",
+            input_size=size,
             untrained=args.untrained,
         )
+    given = [f"--{n}" for n in ("padding", "resize") if getattr(args, n) is not None]
+    if given:
+        what = {"tensorflow": "a TensorFlow checkpoint", "onnx": "an ONNX graph"}[kind]
+        raise CheckpointError(
+            f"{' and '.join(given)} {'apply' if len(given) > 1 else 'applies'} to PyTorch "
+            f"checkpoints only: {what} carries its own conventions"
+        )
+    if kind == "tensorflow":
+        return convert_tf_checkpoint(
+            args.model, args.output, head=args.head, input_size=size, untrained=args.untrained
+        )
+    if args.head is not None:
+        raise CheckpointError("--head applies to PyTorch and TensorFlow checkpoints only")
+    from pydnet_engine.onnx_io import convert_onnx
+
+    return convert_onnx(
+        args.model,
+        args.output,
+        input_size=args.input_size,
+        untrained=args.untrained or None,
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    kind = _kind(args.model)
+    try:
+        summary = _convert(args, kind)
+    except (CheckpointError, ImportError) as exc:  # OnnxImportError is a ValueError too
+        print(f"convert.py: error: {exc}", file=sys.stderr)
+        return 2
     except ValueError as exc:
         print(f"convert.py: error: {exc}", file=sys.stderr)
         return 2
-    try:
-        summary = convert_checkpoint(args.checkpoint, args.output, desc)
-    except CheckpointError as exc:
-        print(f"convert.py: error: {exc}", file=sys.stderr)
-        return 2
-    except ImportError as exc:
-        print(f"convert.py: error: {exc}", file=sys.stderr)
-        return 2
     except OSError as exc:
-        reading = exc.filename is not None and str(exc.filename) == str(args.checkpoint)
+        reading = exc.filename is not None and str(exc.filename).startswith(str(args.model))
         if exc.filename is None:
             message = str(exc)  # already says what it could not do
         elif reading:
-            message = f"cannot read the checkpoint: {exc}"
+            message = f"cannot read the model: {exc}"
         else:
             message = f"cannot write the output: {exc}"
         print(f"convert.py: error: {message}", file=sys.stderr)
@@ -107,6 +163,8 @@ def main(argv: list[str] | None = None) -> int:
 
     d = summary.descriptor
     print(f"wrote {summary.output} ({summary.file_size} bytes)")
+    for note in summary.notes:
+        print(f"  {note}")
     print(f"  tensors:            {summary.tensor_count}")
     print(f"  parameters:         {summary.parameter_count}")
     print(f"  num_levels:         {d.num_levels}")
@@ -115,6 +173,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  upsampler_channels: {d.upsampler_channels}")
     print(f"  padding:            {d.padding}")
     print(f"  resize:             {d.resize}")
+    print(f"  head:               {d.head}")
     print(f"  leaky_alpha:        {d.leaky_alpha}")
     print(f"  output_scale:       {d.output_scale}")
     print(f"  input size:         {d.input_height}x{d.input_width}")

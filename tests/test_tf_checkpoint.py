@@ -1,0 +1,437 @@
+"""TensorFlow 1 checkpoints of the authors' graphs, read without TensorFlow.
+
+TensorFlow itself (tensorflow-cpu 2.22, tf.compat.v1) builds the authors' graphs with their
+variable scopes (IROS18 PyD-Net, 6 levels, and PyDNet2, 4 levels, with Adam slots), saves them
+with tf.compat.v1.train.Saver and computes the full-size disparities; the converted weights.bin
+must give the same on the engine within 1e-5. The reader itself is checked on the authors' real
+index files (../shared/fixtures) and on damaged bundles.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+import pydnet_engine
+from conftest import photograph
+from pydnet_engine.convert import (
+    CheckpointError,
+    convert_tf_checkpoint,
+    plan_tf_checkpoint,
+    tf_checkpoint_to_tensors,
+)
+from pydnet_engine.tf_checkpoint import TFCheckpoint, TFCheckpointError, crc32c, resolve_prefix
+from pydnet_engine.weights import Descriptor, expected_shapes, read_weights
+
+ROOT = Path(__file__).resolve().parents[1]
+FIXTURES = ROOT.parent / "shared" / "fixtures"
+TOLERANCE = 1e-5  # the issue's bound on |engine - TensorFlow|, full-size disparities
+
+IROS18 = Descriptor(padding="tf_same", resize="tf_legacy")
+PYDNET2 = Descriptor(
+    num_levels=4,
+    encoder_channels=(16, 32, 64, 96),
+    padding="tf_same",
+    resize="tf_legacy",
+    output_scale=1.0,
+    head="relu",
+)
+
+
+# ------------------------------------------------------------------------------------------------
+# CRC-32C
+
+
+def _crc32c_bitwise(data: bytes) -> int:
+    """The textbook bit-at-a-time CRC-32C: an independent check of the table-driven one."""
+    crc = 0xFFFFFFFF
+    for byte in data:
+        crc ^= byte
+        for _ in range(8):
+            crc = (crc >> 1) ^ (0x82F63B78 if crc & 1 else 0)
+    return crc ^ 0xFFFFFFFF
+
+
+def test_crc32c_known_values() -> None:
+    # RFC 3720 (iSCSI) appendix B.4 test vectors, and the classic check value.
+    assert crc32c(b"123456789") == 0xE3069283
+    assert crc32c(bytes(32)) == 0x8A9136AA
+    assert crc32c(b"\xff" * 32) == 0x62A8AB43
+    assert crc32c(bytes(range(32))) == 0x46DD794E
+    assert crc32c(b"") == 0
+
+
+@pytest.mark.parametrize("n", [1, 255, 65535, 65536, 65537, 100_003, 300_000])
+def test_crc32c_long_inputs_match_bitwise(n: int) -> None:
+    """The chunked numpy path (n >= 65536) and its tail against the bit-at-a-time CRC."""
+    data = np.random.default_rng(n).integers(0, 256, n, dtype=np.uint8).tobytes()
+    assert crc32c(data) == _crc32c_bitwise(data)
+
+
+# ------------------------------------------------------------------------------------------------
+# The authors' real index files
+
+
+def _fixture(name: str) -> Path:
+    path = FIXTURES / f"{name}.index"
+    if not path.is_file():
+        pytest.skip(f"{path} is not available")
+    return path
+
+
+def test_iros18_index_accepted() -> None:
+    """82 float32 variables, exactly the names and shapes of PyD-Net: nothing missing, skipped or
+    unexpected, and the architecture read from the shapes is IROS18's."""
+    ckpt = TFCheckpoint(_fixture("pydnet_iros18"), check_shards=False)
+    assert ckpt.num_shards == 1 and not ckpt.big_endian
+    assert len(ckpt.entries) == 82
+    assert all(e.dtype == "float32" and e.readable for e in ckpt.entries.values())
+    desc, names, notes = plan_tf_checkpoint(ckpt)
+    assert desc == IROS18
+    assert list(names) == list(expected_shapes(IROS18))
+    assert sorted(names.values()) == sorted(ckpt.entries)
+    assert names["pyramid.conv1a.weight"] == "model/pyramid/conv1a/weights"
+    assert names["L6.estimator.disp3.weight"] == "model/L6/estimator/disp-3/weights"
+    assert names["L2.upsampler.bias"] == "model/L2/upsampler/biases"
+    assert ckpt.entries["model/L2/estimator/disp-3/weights"].shape == (3, 3, 40, 96)
+    assert ckpt.entries["model/L2/upsampler/weights"].shape == (2, 2, 8, 8)
+    # Entries tile the data shard: sorted by offset, each starts where the previous ends.
+    spans = sorted((e.offset, e.size) for e in ckpt.entries.values())
+    assert all(a + n == b for (a, n), (b, _) in zip(spans, spans[1:]))
+    assert sum(n for _, n in spans) == 4 * 1971624  # PyD-Net's parameter count
+    assert any("PyD-Net (IROS 2018)" in n for n in notes)
+
+
+def test_pydnet2_index_accepted() -> None:
+    """165 entries: 54 model variables of the 4-level PyDNet2, 108 Adam slots and three training
+    scalars (beta powers and the int32 step counter 'Variable'), skipped."""
+    ckpt = TFCheckpoint(_fixture("pydnet2_its"), check_shards=False)
+    assert len(ckpt.entries) == 165
+    assert ckpt.entries["Variable"].dtype == "int32" and ckpt.entries["Variable"].shape == ()
+    desc, names, notes = plan_tf_checkpoint(ckpt)
+    assert desc == PYDNET2
+    assert list(names) == list(expected_shapes(PYDNET2))
+    skipped = set(ckpt.entries) - set(names.values())
+    assert len(skipped) == 111
+    assert {"Variable", "beta1_power", "beta2_power"} <= skipped
+    assert all(n.endswith(("/Adam", "/Adam_1")) for n in skipped - {"Variable", "beta1_power",
+                                                                   "beta2_power"})  # fmt: skip
+    assert any("PyDNet2 (T-ITS)" in n for n in notes)
+    assert any("skipped 111" in n for n in notes)
+
+
+def test_fixture_without_data_is_refused_clearly(tmp_path: Path) -> None:
+    """The released index without its .data shard: refused before anything is written."""
+    index = _fixture("pydnet_iros18")
+    shutil.copy(index, tmp_path / "pydnet.index")
+    out = tmp_path / "w.bin"
+    with pytest.raises(CheckpointError, match=r"pydnet\.data-00000-of-00001: missing"):
+        convert_tf_checkpoint(tmp_path / "pydnet", out)
+    assert not out.exists()
+
+
+# ------------------------------------------------------------------------------------------------
+# Checkpoints written by TensorFlow
+
+
+def _tf() -> Any:
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+    tf = pytest.importorskip("tensorflow")
+    return tf
+
+
+def _authors_graph(tf: Any, x: Any, desc: Descriptor) -> dict[int, Any]:
+    """The authors' graph (pydnet.py / layers.py) in tf.compat.v1: variables created by
+    get_variable under model/pyramid/conv{i}{a,b}, model/L{k}/estimator/disp-{3..6} and
+    model/L{k}/upsampler; 'SAME' convolutions, leaky ReLU 0.2, conv2d_transpose 2x2 stride 2.
+    Returns the full-size disparity of every level (TF1 resize_images, bilinear)."""
+    v1 = tf.compat.v1
+    rng_bias = v1.random_normal_initializer(stddev=0.05, seed=3)
+
+    # With the relu head, disp-6 is what the output is: initialised so that the disparities lie
+    # in a trained model's range (a fraction of the width, ~0.1) and mostly above 0.
+    relu_w = v1.random_normal_initializer(stddev=0.02, seed=4)
+    relu_b = v1.random_normal_initializer(mean=0.1, stddev=0.02, seed=5)
+
+    def conv(h: Any, name: str, c_in: int, c_out: int, stride: int, act: bool) -> Any:
+        last = name == "disp-6" and desc.head == "relu"
+        with v1.variable_scope(name):
+            w = v1.get_variable(
+                "weights", [3, 3, c_in, c_out], tf.float32, initializer=relu_w if last else None
+            )
+            b = v1.get_variable(
+                "biases", [c_out], tf.float32, initializer=relu_b if last else rng_bias
+            )
+        y = tf.nn.conv2d(h, w, strides=[1, stride, stride, 1], padding="SAME") + b
+        return tf.nn.leaky_relu(y, alpha=0.2) if act else y
+
+    levels, enc = desc.num_levels, (3, *desc.encoder_channels)
+    d = desc.decoder_channels
+    u = desc.upsampler_channels
+    size = tf.shape(x)[1:3]
+    out: dict[int, Any] = {}
+    with v1.variable_scope("model"):
+        features = []
+        h = x
+        with v1.variable_scope("pyramid"):
+            for i in range(1, levels + 1):
+                h = conv(h, f"conv{i}a", enc[i - 1], enc[i], 2, True)
+                h = conv(h, f"conv{i}b", enc[i], enc[i], 1, True)
+                features.append(h)
+        up = None
+        for k in range(levels, 0, -1):
+            with v1.variable_scope(f"L{k}"):
+                h = features[k - 1] if up is None else tf.concat([features[k - 1], up], -1)
+                c_in = enc[k] + (0 if up is None else u)
+                with v1.variable_scope("estimator"):
+                    h = conv(h, "disp-3", c_in, d[0], 1, True)
+                    h = conv(h, "disp-4", d[0], d[1], 1, True)
+                    h = conv(h, "disp-5", d[1], d[2], 1, True)
+                    h = conv(h, "disp-6", d[2], d[3], 1, False)
+                if desc.head == "relu":
+                    disp = tf.nn.relu(h[:, :, :, 0:2])
+                else:
+                    disp = 0.3 * tf.nn.sigmoid(h[:, :, :, 0:2])
+                out[k] = v1.image.resize_images(disp[:, :, :, 0:1], size)  # TF1 bilinear
+                if k > 1:
+                    with v1.variable_scope("upsampler"):
+                        w = v1.get_variable("weights", [2, 2, u, d[3]], tf.float32)
+                        b = v1.get_variable("biases", [u], tf.float32, initializer=rng_bias)
+                    shape = tf.stack([tf.shape(h)[0], tf.shape(h)[1] * 2, tf.shape(h)[2] * 2, u])
+                    y = tf.nn.conv2d_transpose(h, w, shape, [1, 2, 2, 1], padding="SAME") + b
+                    up = tf.nn.leaky_relu(y, alpha=0.2)
+    return out
+
+
+def _inputs() -> list[np.ndarray]:
+    """Real photographs as uint8 RGB at two network sizes (256x512 nominal, and 320x640)."""
+    from PIL import Image
+
+    out = []
+    for name, (h, w) in (
+        ("astronaut", (256, 512)),
+        ("coffee", (256, 512)),
+        ("chelsea", (320, 640)),
+    ):
+        img = Image.fromarray(photograph(name)).resize((w, h), Image.BILINEAR)
+        out.append(np.asarray(img, dtype=np.uint8))
+    return out
+
+
+@functools.cache
+def _tf_checkpoint(variant: str, root: str) -> tuple[str, list[np.ndarray], dict]:
+    """Builds the graph, trains one Adam step (so the checkpoint holds slots and beta powers, as
+    the authors' PyDNet2 one does), saves it and returns (prefix, inputs, results), results
+    mapping (input index, level) to TensorFlow's full-size disparity."""
+    tf = _tf()
+    desc = IROS18 if variant == "iros18" else PYDNET2
+    graph = tf.Graph()
+    images = _inputs()
+    with graph.as_default():
+        v1 = tf.compat.v1
+        v1.set_random_seed(2018)
+        x = v1.placeholder(tf.float32, [1, None, None, 3])
+        out = _authors_graph(tf, x, desc)
+        if variant == "pydnet2":
+            step = tf.Variable(0, name="Variable", dtype=tf.int32, trainable=False)
+            loss = tf.add_n([tf.reduce_mean(tf.square(o - 0.1)) for o in out.values()])
+            train = v1.train.AdamOptimizer(1e-4).minimize(loss, global_step=step)
+        saver = v1.train.Saver()
+        with v1.Session(graph=graph) as sess:
+            sess.run(v1.global_variables_initializer())
+            if variant == "pydnet2":
+                sess.run(train, {x: images[0][None].astype(np.float32) / 255})
+            prefix = saver.save(sess, os.path.join(root, variant, "model"), write_meta_graph=False)
+            results = {}
+            for i, img in enumerate(images):
+                feed = {x: img[None].astype(np.float32) / np.float32(255)}
+                got = sess.run([out[k] for k in (1, 2, 3)], feed)
+                for k, value in zip((1, 2, 3), got):
+                    results[(i, k)] = value[0, :, :, 0]
+    return prefix, images, results
+
+
+@pytest.fixture(scope="module")
+def tf_root(tmp_path_factory: pytest.TempPathFactory) -> str:
+    return str(tmp_path_factory.mktemp("tf"))
+
+
+@pytest.mark.parametrize("variant", ["iros18", "pydnet2"])
+def test_tensorflow_checkpoint_matches_tensorflow(variant: str, tf_root: str, tmp_path: Path):
+    """convert.py on a checkpoint TensorFlow wrote; the engine's full-size disparities of levels
+    1-3 on three photographs (two sizes) are TensorFlow's within 1e-5."""
+    prefix, images, expected = _tf_checkpoint(variant, tf_root)
+    out = tmp_path / "w.bin"
+    run = subprocess.run(
+        [sys.executable, str(ROOT / "tools" / "convert.py"), prefix, str(out)],
+        capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr
+    name = "PyD-Net (IROS 2018)" if variant == "iros18" else "PyDNet2 (T-ITS)"
+    assert f"variant: {name}" in run.stdout
+    desc, _ = read_weights(out)
+    assert desc == (IROS18 if variant == "iros18" else PYDNET2)
+    if variant == "pydnet2":  # 54 x (Adam, Adam_1) slots, two beta powers and the step
+        assert "skipped 111 optimizer/training variable(s): Variable, beta1_power" in run.stdout
+    model = pydnet_engine.load(out, threads=2)
+    worst = 0.0
+    for (i, level), tf_disp in expected.items():
+        img = images[i]
+        got = model.infer(img, level, size=img.shape[:2])
+        assert got.shape == tf_disp.shape
+        err = float(np.max(np.abs(got - tf_disp)))
+        worst = max(worst, err)
+        assert err <= TOLERANCE, f"{variant} image {i} level {level}: max |engine - TF| {err:.3g}"
+        assert float(np.ptp(tf_disp)) > 1e-3, "a flat disparity would prove little"
+    print(f"{variant}: max |engine - TensorFlow| over {len(expected)} outputs: {worst:.3g}")
+
+
+def test_converted_tensors_are_the_checkpoint_values(tf_root: str) -> None:
+    """The tensors are TensorFlow's values permuted (3, 2, 0, 1), bit for bit: read here with
+    tf.train.load_checkpoint, independently of our reader."""
+    tf = _tf()
+    prefix, _, _ = _tf_checkpoint("pydnet2", tf_root)
+    _, tensors, _ = tf_checkpoint_to_tensors(prefix)
+    reader = tf.train.load_checkpoint(prefix)
+    names = plan_tf_checkpoint(TFCheckpoint(prefix))[1]
+    for ours, tf_name in names.items():
+        value = reader.get_tensor(tf_name)
+        if value.ndim == 4:
+            value = value.transpose(3, 2, 0, 1)
+        assert np.array_equal(tensors[ours], value), ours
+    # ...and every entry of our reader, including the skipped ones, agrees with TensorFlow's.
+    ckpt = TFCheckpoint(prefix)
+    shapes = reader.get_variable_to_shape_map()
+    assert set(shapes) == set(ckpt.entries)
+    for name, entry in ckpt.entries.items():
+        assert tuple(shapes[name]) == entry.shape, name
+        assert np.array_equal(ckpt.read(name), reader.get_tensor(name)), name
+
+
+# ------------------------------------------------------------------------------------------------
+# Damaged and incomplete bundles
+
+
+def _copy(tf_root: str, tmp_path: Path, variant: str = "iros18") -> Path:
+    prefix, _, _ = _tf_checkpoint(variant, tf_root)
+    src = Path(prefix)
+    for f in src.parent.glob(src.name + ".*"):
+        shutil.copy(f, tmp_path / f.name)
+    return tmp_path / src.name
+
+
+def _refused(prefix: Path, match: str) -> None:
+    out = prefix.parent / "out.bin"
+    with pytest.raises(CheckpointError, match=match):
+        convert_tf_checkpoint(prefix, out)
+    assert not out.exists()
+
+
+def test_bad_tensor_checksum_refused(tf_root: str, tmp_path: Path) -> None:
+    prefix = _copy(tf_root, tmp_path)
+    entry = TFCheckpoint(prefix).entries["model/pyramid/conv3b/weights"]
+    data = bytearray(Path(f"{prefix}.data-00000-of-00001").read_bytes())
+    data[entry.offset + 100] ^= 0x01
+    Path(f"{prefix}.data-00000-of-00001").write_bytes(data)
+    _refused(prefix, r"checksum mismatch in tensor model/pyramid/conv3b/weights")
+
+
+def test_bad_index_checksum_refused(tf_root: str, tmp_path: Path) -> None:
+    prefix = _copy(tf_root, tmp_path)
+    index = bytearray(Path(f"{prefix}.index").read_bytes())
+    index[40] ^= 0x20  # inside the first data block
+    Path(f"{prefix}.index").write_bytes(index)
+    _refused(prefix, r"checksum mismatch in the data block")
+
+
+def test_missing_shard_refused(tf_root: str, tmp_path: Path) -> None:
+    prefix = _copy(tf_root, tmp_path)
+    os.remove(f"{prefix}.data-00000-of-00001")
+    _refused(prefix, r"model\.data-00000-of-00001: missing")
+
+
+def test_truncated_shard_refused(tf_root: str, tmp_path: Path) -> None:
+    prefix = _copy(tf_root, tmp_path)
+    shard = Path(f"{prefix}.data-00000-of-00001")
+    shard.write_bytes(shard.read_bytes()[:-10])
+    _refused(prefix, r"truncated or belongs to another checkpoint")
+
+
+@pytest.mark.parametrize("cut", [0, 10, 47, 100, -49, -1])
+def test_truncated_index_refused(tf_root: str, tmp_path: Path, cut: int) -> None:
+    prefix = _copy(tf_root, tmp_path)
+    index = Path(f"{prefix}.index")
+    data = index.read_bytes()
+    index.write_bytes(data[:cut] if cut >= 0 else data[:cut] + b"")
+    _refused(prefix, r"model\.index: ")
+
+
+def test_missing_variable_refused(tf_root: str, tmp_path: Path) -> None:
+    """A checkpoint TensorFlow wrote without one variable: named in the message."""
+    tf = _tf()
+    graph = tf.Graph()
+    with graph.as_default():
+        v1 = tf.compat.v1
+        x = v1.placeholder(tf.float32, [1, 64, 128, 3])
+        _authors_graph(tf, x, IROS18)
+        keep = [v for v in v1.global_variables() if "L1/estimator/disp-6/biases" not in v.name]
+        with v1.Session(graph=graph) as sess:
+            sess.run(v1.global_variables_initializer())
+            prefix = v1.train.Saver(var_list=keep).save(
+                sess, str(tmp_path / "partial"), write_meta_graph=False
+            )
+    _refused(Path(prefix), r"missing variables \(1\): model/L1/estimator/disp-6/biases")
+
+
+def test_unexpected_variable_refused(tf_root: str, tmp_path: Path) -> None:
+    tf = _tf()
+    graph = tf.Graph()
+    with graph.as_default():
+        v1 = tf.compat.v1
+        x = v1.placeholder(tf.float32, [1, 64, 128, 3])
+        _authors_graph(tf, x, IROS18)
+        v1.get_variable("model/L1/refiner/weights", [3, 3, 8, 8])
+        with v1.Session(graph=graph) as sess:
+            sess.run(v1.global_variables_initializer())
+            prefix = v1.train.Saver().save(sess, str(tmp_path / "extra"), write_meta_graph=False)
+    _refused(Path(prefix), r"unexpected variables \(1\): model/L1/refiner/weights")
+
+
+def test_not_a_checkpoint_refused(tmp_path: Path) -> None:
+    (tmp_path / "x.index").write_bytes(b"hello, this is not a table" * 3)
+    _refused(tmp_path / "x", r"not a TensorFlow checkpoint index")
+    _refused(tmp_path / "nothing", r"nothing\.index: no such file")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(TFCheckpointError, match="without a TensorFlow checkpoint"):
+        resolve_prefix(tmp_path / "empty")
+
+
+def test_prefix_forms(tf_root: str, tmp_path: Path) -> None:
+    """The prefix, its .index, a .data shard and the directory (with TensorFlow's 'checkpoint'
+    state file, or a single .index) all name the same checkpoint."""
+    prefix = _copy(tf_root, tmp_path)
+    for form in (prefix, f"{prefix}.index", f"{prefix}.data-00000-of-00001", tmp_path):
+        assert resolve_prefix(form) == prefix, form
+    (tmp_path / "checkpoint").write_text('model_checkpoint_path: "model"\n')
+    assert resolve_prefix(tmp_path) == prefix
+
+
+def test_cli_errors(tmp_path: Path) -> None:
+    """convert.py exits 2 with a one-line reason for a checkpoint it cannot read."""
+    shutil.copy(_fixture("pydnet_iros18"), tmp_path / "pydnet.index")
+    run = subprocess.run(
+        [sys.executable, str(ROOT / "tools" / "convert.py"), str(tmp_path / "pydnet"),
+         str(tmp_path / "w.bin")],
+        capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    assert run.returncode == 2
+    assert "convert.py: error:" in run.stderr and "missing" in run.stderr
+    assert not (tmp_path / "w.bin").exists()
