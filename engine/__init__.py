@@ -38,6 +38,7 @@ __all__ = [
     "UntrainedModelWarning",
     "WeightsError",
     "WeightsIOError",
+    "disparity_to_depth",
     "infer",
     "load",
     "load_bundled",
@@ -95,10 +96,58 @@ def infer(
     """The disparity (inverse depth, as a fraction of the image width) of one image.
 
     img: HxWx3 uint8 (0..255) or float (0..1), RGB, or BGR with channels="bgr" (OpenCV frames).
-    level: 1 (half resolution, the best) .. 6; level k runs only the decoders k..6.
+    level: 1 (half resolution, the best) .. num_levels (6 for PyD-Net, 4 for PyDNet2); level k
+        runs only the decoders num_levels..k.
     weights: a weights.bin path or a loaded Model; None uses $PYDNET_WEIGHTS, then the bundled
-        model. size: the network input size (h, w), multiples of 64; default the model's nominal
-        size (256x512); the image is resized to it and the disparity back to the image's size.
+        model. size: the network input size (h, w), multiples of 2**num_levels (64 for PyD-Net);
+        default the model's nominal size (256x512); the image is resized to it and the disparity
+        back to the image's size. See disparity_to_depth for metres.
     threads: None for all cores. Returns a float32 HxW array.
     """
     return _cached_model(weights, threads).infer(img, level, size=size, channels=channels)
+
+
+def disparity_to_depth(
+    disparity: np.ndarray,
+    baseline: float,
+    focal: float,
+    width: int | None = None,
+    *,
+    max_depth: float | None = None,
+) -> np.ndarray:
+    """Depth (in the unit of ``baseline``) from a disparity map of ``infer``.
+
+    PyD-Net's disparity is a fraction of the image width, as in the stereo training it was
+    learned from (Godard et al., CVPR 2017): the disparity in pixels is ``disparity * width``,
+    so ``depth = baseline * focal / (disparity * width)``. ``focal`` is the focal length in
+    pixels of an image ``width`` pixels wide (default: the disparity map's width; pass the
+    calibration's width when the focal length is that of another resolution). For the KITTI
+    cameras the models were trained on, baseline = 0.54 m and focal = 721.5377 px at width 1242.
+    Since the scale was learned from that rig, other cameras give depth up to a scale.
+
+    Zero disparity (at infinity) gives inf; ``max_depth`` clips to it instead. Returns float32.
+    """
+    d = np.asarray(disparity)
+    if d.dtype.kind != "f" or d.ndim != 2:
+        raise InvalidInputError(
+            f"disparity must be an HxW float array (what infer returns), got {d.ndim}-d {d.dtype}"
+        )
+    if not np.isfinite(d).all() or (d < 0).any():
+        raise InvalidInputError("disparity must be finite and non-negative, as infer returns it")
+    for name, value in (("baseline", baseline), ("focal", focal)):
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.number)):
+            raise InvalidInputError(f"{name} must be a number, got {value!r}")
+        if not (np.isfinite(value) and value > 0):
+            raise InvalidInputError(f"{name} must be positive and finite, got {value}")
+    if width is None:
+        width = d.shape[1]
+    if isinstance(width, bool) or not isinstance(width, (int, np.integer)) or width <= 0:
+        raise InvalidInputError(f"width must be a positive integer (pixels), got {width!r}")
+    if max_depth is not None and not (np.isfinite(max_depth) and max_depth > 0):
+        raise InvalidInputError(f"max_depth must be positive and finite, got {max_depth}")
+    pixels = d.astype(np.float64) * float(width)
+    with np.errstate(divide="ignore"):
+        depth = float(baseline) * float(focal) / pixels  # 0 -> inf
+    if max_depth is not None:
+        np.minimum(depth, float(max_depth), out=depth)
+    return depth.astype(np.float32)

@@ -296,3 +296,44 @@ def test_caller_buffer_matches_workspace(model):
         assert b"pydnet_workspace_size" in ffi.string(err.message)
     assert lib.pydnet_workspace_size(model._handle, 7, 0, 0) == 0
     assert lib.pydnet_workspace_size(model._handle, 1, 100, 64) == 0
+
+
+# ------------------------------------------------------------------------------------------------
+# disparity_to_depth
+
+
+def test_disparity_to_depth_kitti_numbers() -> None:
+    """depth = baseline * focal / (disparity * width): KITTI's rig (0.54 m, 721.5377 px at 1242
+    px) at disparity 0.1 of the width is 124.2 px, so 0.54 * 721.5377 / 124.2 = 3.1371 m."""
+    d = np.array([[0.1, 0.05], [0.3, 0.0]], dtype=np.float32)
+    depth = pydnet_engine.disparity_to_depth(d, 0.54, 721.5377, width=1242)
+    assert depth.dtype == np.float32 and depth.shape == d.shape
+    assert depth[0, 0] == pytest.approx(3.13711, rel=1e-5)
+    assert depth[0, 1] == pytest.approx(2 * 3.13711, rel=1e-5)  # half the disparity, twice as far
+    assert depth[1, 0] == pytest.approx(3.13711 / 3, rel=1e-5)
+    assert depth[1, 1] == np.inf  # zero disparity: at infinity
+    clipped = pydnet_engine.disparity_to_depth(d, 0.54, 721.5377, width=1242, max_depth=80.0)
+    assert clipped[1, 1] == 80.0 and clipped[0, 0] == depth[0, 0]
+
+
+def test_disparity_to_depth_default_width_is_the_maps() -> None:
+    d = np.full((4, 10), 0.2, dtype=np.float32)
+    assert pydnet_engine.disparity_to_depth(d, 1.0, 10.0)[0, 0] == pytest.approx(10.0 / 2.0)
+
+
+@pytest.mark.parametrize(
+    "args,kwargs,message",
+    [
+        ((np.zeros((2, 2), np.uint8), 0.5, 700.0), {}, "HxW float array"),
+        ((np.zeros((2, 2, 1), np.float32), 0.5, 700.0), {}, "HxW float array"),
+        ((np.full((2, 2), -0.1, np.float32), 0.5, 700.0), {}, "non-negative"),
+        ((np.full((2, 2), np.nan, np.float32), 0.5, 700.0), {}, "finite"),
+        ((np.zeros((2, 2), np.float32), 0.0, 700.0), {}, "baseline must be positive"),
+        ((np.zeros((2, 2), np.float32), 0.5, "700"), {}, "focal must be a number"),
+        ((np.zeros((2, 2), np.float32), 0.5, 700.0), {"width": 0}, "width must be a positive"),
+        ((np.zeros((2, 2), np.float32), 0.5, 700.0), {"max_depth": -1}, "max_depth"),
+    ],
+)
+def test_disparity_to_depth_refuses_bad_input(args, kwargs, message) -> None:
+    with pytest.raises(InvalidInputError, match=message):
+        pydnet_engine.disparity_to_depth(*args, **kwargs)
