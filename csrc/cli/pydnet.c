@@ -50,6 +50,8 @@ static void usage(FILE *out) {
             "                               disparity lies in [0, output_scale) (output_scale is\n"
             "                               in the weights file, 0.3 for PyD-Net), so the scale\n"
             "                               is the same for every image and frames compare\n"
+            "                               (PyDNet2's relu head, output_scale 1: values above 1\n"
+            "                               are clamped, a disparity wider than the image)\n"
             "  -l, --level N        pyramid level 1 (half resolution, default) .. num_levels\n"
             "  -t, --threads N      threads (default 0: all cores)\n"
             "      --isa NAME       auto (default), scalar, avx2, avx512 or neon\n"
