@@ -435,3 +435,166 @@ def test_cli_errors(tmp_path: Path) -> None:
     assert run.returncode == 2
     assert "convert.py: error:" in run.stderr and "missing" in run.stderr
     assert not (tmp_path / "w.bin").exists()
+
+
+def test_random_index_damage_never_crashes(tf_root: str, tmp_path: Path) -> None:
+    """400 random byte changes and cuts of a real index: each is read or refused with
+    TFCheckpointError (the block CRCs catch nearly all), never another exception."""
+    prefix = _copy(tf_root, tmp_path, "pydnet2")
+    index = Path(f"{prefix}.index")
+    original = index.read_bytes()
+    rng = np.random.default_rng(11)
+    outcomes = {"read": 0, "refused": 0}
+    for trial in range(400):
+        data = bytearray(original)
+        if trial % 4 == 3:
+            data = data[: int(rng.integers(0, len(data)))]
+        else:
+            for _ in range(int(rng.integers(1, 4))):
+                data[int(rng.integers(0, len(data)))] = int(rng.integers(0, 256))
+        index.write_bytes(bytes(data))
+        try:
+            TFCheckpoint(prefix)
+            outcomes["read"] += 1
+        except TFCheckpointError:
+            outcomes["refused"] += 1
+    assert outcomes["refused"] > 300, outcomes
+
+
+# A minimal writer of the index format (LevelDB table: one data block, restart at every entry,
+# an index block, the footer), to craft entries whose block checksums are right but whose
+# contents are not; built from the format's description, not from the reader.
+
+
+def _varint_bytes(value: int) -> bytes:
+    out = bytearray()
+    while True:
+        byte = value & 0x7F
+        value >>= 7
+        out.append(byte | (0x80 if value else 0))
+        if not value:
+            return bytes(out)
+
+
+def _field(number: int, wire: int, payload: bytes | int) -> bytes:
+    key = _varint_bytes(number << 3 | wire)
+    if wire == 0:
+        return key + _varint_bytes(int(payload))  # type: ignore[arg-type]
+    if wire == 5:
+        return key + int(payload).to_bytes(4, "little")  # type: ignore[arg-type]
+    assert isinstance(payload, bytes)
+    return key + _varint_bytes(len(payload)) + payload
+
+
+def _mask(crc: int) -> int:
+    return ((((crc >> 15) | (crc << 17)) & 0xFFFFFFFF) + 0xA282EAD8) & 0xFFFFFFFF
+
+
+def _block(entries: list[tuple[bytes, bytes]]) -> bytes:
+    body, restarts = bytearray(), []
+    for key, value in entries:
+        restarts.append(len(body))
+        body += _varint_bytes(0) + _varint_bytes(len(key)) + _varint_bytes(len(value))
+        body += key + value
+    for r in restarts or [0]:
+        body += r.to_bytes(4, "little")
+    body += len(restarts or [0]).to_bytes(4, "little")
+    return bytes(body)
+
+
+def _table(entries: list[tuple[bytes, bytes]]) -> bytes:
+    out = bytearray()
+
+    def put(block: bytes) -> bytes:
+        handle = _varint_bytes(len(out)) + _varint_bytes(len(block))
+        out.extend(block + b"\0" + _mask(crc32c(block + b"\0")).to_bytes(4, "little"))
+        return handle
+
+    data_handle = put(_block(entries))
+    meta_handle = put(_block([]))
+    index_handle = put(_block([(entries[-1][0] + b"\xff", data_handle)]))
+    footer = (meta_handle + index_handle).ljust(40, b"\0")
+    return bytes(out + footer + (0xDB4775248B80FB57).to_bytes(8, "little"))
+
+
+def _entry(dtype: int, shape: tuple[int, ...], offset: int, size: int, crc: int, **extra) -> bytes:
+    dims = b"".join(_field(2, 2, _field(1, 0, d & (2**64 - 1))) for d in shape)
+    out = _field(1, 0, dtype) + _field(2, 2, dims)
+    if extra.get("shard"):
+        out += _field(3, 0, extra["shard"])
+    out += _field(4, 0, offset) + _field(5, 0, size) + _field(6, 5, _mask(crc))
+    if extra.get("sliced"):
+        out += _field(7, 2, b"")
+    return out
+
+
+def _header(shards: int = 1, endianness: int = 0, min_consumer: int = 0) -> bytes:
+    version = _field(1, 0, 1) + (_field(2, 0, min_consumer) if min_consumer else b"")
+    return (
+        _field(1, 0, shards)
+        + (_field(2, 0, endianness) if endianness else b"")
+        + _field(3, 2, version)
+    )
+
+
+def _write_bundle(tmp_path: Path, entries: list[tuple[bytes, bytes]], data: bytes) -> Path:
+    prefix = tmp_path / "crafted"
+    Path(f"{prefix}.index").write_bytes(_table(entries))
+    Path(f"{prefix}.data-00000-of-00001").write_bytes(data)
+    return prefix
+
+
+def test_crafted_bundle_reads(tmp_path: Path) -> None:
+    """The hand-written table is read back: values, shapes and both byte orders."""
+    a = np.arange(6, dtype="<f4").reshape(2, 3)
+    b = np.array([1.5, -2.0], dtype=">f4")
+    data = a.tobytes() + b.tobytes()
+    little = _write_bundle(tmp_path, [
+        (b"", _header()),
+        (b"a", _entry(1, (2, 3), 0, 24, crc32c(a.tobytes()))),
+    ], data)  # fmt: skip
+    ckpt = TFCheckpoint(little)
+    assert np.array_equal(ckpt.read("a"), a) and ckpt.read("a").dtype == np.float32
+    big = _write_bundle(tmp_path, [
+        (b"", _header(endianness=1)),
+        (b"b", _entry(1, (2,), 24, 8, crc32c(b.tobytes()))),
+    ], data)  # fmt: skip
+    assert np.array_equal(TFCheckpoint(big).read("b"), [1.5, -2.0])
+
+
+@pytest.mark.parametrize(
+    "entries,message",
+    [
+        ([(b"", _header(min_consumer=2))], "bundle readers of version 2"),
+        ([(b"", _header(shards=0))], "0 shards"),
+        ([(b"", _header(endianness=3))], "unknown endianness 3"),
+        ([(b"a", _entry(1, (2,), 0, 8, 0))], "no bundle header"),
+        ([(b"", _header()), (b"a", _entry(1, (2, 3), 0, 20, 0))], "20 bytes for a float32"),
+        ([(b"", _header()), (b"a", _entry(1, (-2,), 0, 8, 0))], "negative dimension"),
+        ([(b"", _header()), (b"a", _entry(1, (2,), 0, 8, 0, shard=1))], "shard 1, but"),
+        ([(b"", _header()), (b"a", b"\x08")], "a: a corrupt entry"),
+        ([(b"", _header()), (b"\xff\xfe", _entry(1, (2,), 0, 8, 0))], "not UTF-8"),
+    ],
+)
+def test_crafted_bad_entries_refused(tmp_path: Path, entries, message: str) -> None:
+    prefix = _write_bundle(tmp_path, entries, bytes(64))
+    with pytest.raises(TFCheckpointError, match=message):
+        TFCheckpoint(prefix)
+
+
+def test_crafted_unreadable_tensors(tmp_path: Path) -> None:
+    """Strings and partitioned variables are listed but cannot be read, and say why."""
+    prefix = _write_bundle(tmp_path, [
+        (b"", _header()),
+        (b"s", _entry(7, (), 0, 5, 0)),
+        (b"v", _entry(1, (4,), 0, 0, 0, sliced=True)),
+        (b"w", _entry(1, (2,), 0, 8, 12345)),
+    ], bytes(64))  # fmt: skip
+    ckpt = TFCheckpoint(prefix)
+    assert ckpt.entries["s"].dtype == "string" and not ckpt.entries["s"].readable
+    with pytest.raises(TFCheckpointError, match="a string tensor"):
+        ckpt.read("s")
+    with pytest.raises(TFCheckpointError, match="partitioned variable"):
+        ckpt.read("v")
+    with pytest.raises(TFCheckpointError, match="checksum mismatch in tensor w"):
+        ckpt.read("w")
