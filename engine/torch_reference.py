@@ -262,22 +262,6 @@ def load_weights_bytes(data: bytes) -> PyDNet:
     return _model_from_weights(desc, dict(tensors))
 
 
-def _source_index(
-    out_size: int, in_size: int, mode: str, dtype: torch.dtype
-) -> tuple[Tensor, Tensor, Tensor]:
-    """For each output index: (i0, i1, weight of i1) along one dimension."""
-    dst = torch.arange(out_size, dtype=dtype)
-    scale = torch.tensor(in_size / out_size, dtype=dtype)
-    if mode == "tf_legacy":
-        src = dst * scale
-    else:
-        src = torch.clamp((dst + 0.5) * scale - 0.5, min=0.0)
-    i0 = torch.clamp(torch.floor(src).to(torch.int64), max=in_size - 1)
-    i1 = torch.clamp(i0 + 1, max=in_size - 1)
-    weight = src - i0.to(dtype)
-    return i0, i1, weight
-
-
 def resize_bilinear(x: Tensor, size: tuple[int, int], mode: str) -> Tensor:
     """Bilinear resize of an NCHW tensor to ``size`` = (height, width).
 
@@ -300,14 +284,14 @@ def resize_bilinear(x: Tensor, size: tuple[int, int], mode: str) -> Tensor:
         return F.interpolate(
             x, size=(out_h, out_w), mode="bilinear", align_corners=False, antialias=False
         )
-    y0, y1, wy = _source_index(out_h, x.shape[2], mode, x.dtype)
-    x0, x1, wx = _source_index(out_w, x.shape[3], mode, x.dtype)
-    wy = wy.to(x.device).view(1, 1, -1, 1)
-    wx = wx.to(x.device).view(1, 1, 1, -1)
-    # Along x first, then y, in the order of TF's kernel.
-    left = x.index_select(3, x0.to(x.device))
-    right = x.index_select(3, x1.to(x.device))
-    columns = left + (right - left) * wx
-    top = columns.index_select(2, y0.to(x.device))
-    bottom = columns.index_select(2, y1.to(x.device))
-    return top + (bottom - top) * wy
+    # TF1's legacy mapping src = dst * in / out, with i1 = min(i0 + 1, in - 1), is exactly an
+    # align_corners=True resize from in + 1 to out + 1 samples ((in + 1 - 1) / (out + 1 - 1) =
+    # in / out) of the input with its last row and column repeated (the clamp), cropped to
+    # out. Written this way it exports to ONNX as Pad(edge) -> Resize -> Slice rather than
+    # gathers, and torch's kernel computes the same src and weights (tests/test_onnx.py checks
+    # it against the index formula, downscales included).
+    padded = F.pad(x, (0, 1, 0, 1), mode="replicate")
+    resized = F.interpolate(
+        padded, size=(out_h + 1, out_w + 1), mode="bilinear", align_corners=True, antialias=False
+    )
+    return resized[:, :, :out_h, :out_w].contiguous()
