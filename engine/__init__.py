@@ -143,7 +143,11 @@ def disparity_to_depth(
         width = d.shape[1]
     if isinstance(width, bool) or not isinstance(width, (int, np.integer)) or width <= 0:
         raise InvalidInputError(f"width must be a positive integer (pixels), got {width!r}")
-    if max_depth is not None and not (np.isfinite(max_depth) and max_depth > 0):
+    if max_depth is not None and (
+        isinstance(max_depth, bool)
+        or not isinstance(max_depth, (int, float, np.number))
+        or not (np.isfinite(max_depth) and max_depth > 0)
+    ):
         raise InvalidInputError(f"max_depth must be positive and finite, got {max_depth}")
     pixels = d.astype(np.float64) * float(width)
     with np.errstate(divide="ignore"):

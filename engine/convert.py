@@ -216,7 +216,7 @@ def descriptor_for_state_dict(
         "padding": padding,
         "resize": resize or ("half_pixel" if padding == "torch" else "tf_legacy"),
         "head": head,
-        "output_scale": output_scale or (1.0 if head == "relu" else 0.3),
+        "output_scale": (1.0 if head == "relu" else 0.3) if output_scale is None else output_scale,
         "input_height": input_size[0],
         "input_width": input_size[1],
         "untrained": untrained,
@@ -266,9 +266,9 @@ _SLOT = re.compile(
     r"(Adam|Adam_\d+|Momentum|RMSProp|RMSProp_\d+|Adagrad|Ftrl|Ftrl_\d+|"
     r"ExponentialMovingAverage)"
 )
-_TF_CONV = re.compile(r"pyramid/conv(\d+)([ab])/(weights|biases)")
-_TF_DECODER = re.compile(r"L(\d+)/estimator/disp-([3-6])/(weights|biases)")
-_TF_UPSAMPLER = re.compile(r"L(\d+)/upsampler/(weights|biases)")
+_TF_CONV = re.compile(r"pyramid/conv([1-9]\d*)([ab])/(weights|biases)")
+_TF_DECODER = re.compile(r"L([1-9]\d*)/estimator/disp-([3-6])/(weights|biases)")
+_TF_UPSAMPLER = re.compile(r"L([1-9]\d*)/upsampler/(weights|biases)")
 
 
 def _tf_name(scope: str, tf: str) -> str | None:

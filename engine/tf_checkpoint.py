@@ -11,11 +11,13 @@ wire format. Facts from TensorFlow's tensor_bundle.proto / tensor_bundle.cc and 
 table_format.md; the code is the project's own.
 
 Only what a PyD-Net checkpoint needs is read: numeric tensors stored whole. Partitioned
-(sliced) variables and strings are listed but cannot be read, and say so.
+(sliced) variables and strings are listed but cannot be read, and say so; the slices' own
+entries (keys that begin with a NUL byte) are not listed.
 """
 
 from __future__ import annotations
 
+import codecs
 import math
 import os
 import re
@@ -37,6 +39,11 @@ _TABLE_MAGIC = 0xDB4775248B80FB57
 _FOOTER_SIZE = 48
 _BLOCK_TRAILER_SIZE = 5
 _CRC_MASK_DELTA = 0xA282EAD8
+_U64 = (1 << 64) - 1
+# Limits on a tensor's shape, far above any model's, so that the sizes stay exact integers that
+# numpy can reshape to.
+_MAX_RANK = 32
+_MAX_ELEMENTS = 1 << 48
 # TensorFlow's tensor-bundle version (core/public/version.h: kTensorBundleVersion = 1).
 _BUNDLE_VERSION = 1
 
@@ -160,7 +167,7 @@ def _varint(buf: bytes, pos: int, end: int) -> tuple[int, int]:
         pos += 1
         result |= (byte & 0x7F) << shift
         if byte < 0x80:
-            return result, pos
+            return result & _U64, pos  # a 10-byte varint holds 64 bits, the rest is dropped
         shift += 7
 
 
@@ -206,6 +213,20 @@ def _last_int(fields: dict[int, list[int | bytes]], number: int, default: int = 
     if not isinstance(value, int):
         raise _Truncated
     return value
+
+
+def _varints(values: list[int | bytes]) -> list[int]:
+    """The values of a repeated integer field, unpacked (proto3 packs them by default)."""
+    out: list[int] = []
+    for value in values:
+        if isinstance(value, int):
+            out.append(value)
+            continue
+        pos = 0
+        while pos < len(value):
+            item, pos = _varint(value, pos, len(value))
+            out.append(item)
+    return out
 
 
 def _signed64(value: int) -> int:
@@ -257,20 +278,21 @@ def resolve_prefix(path: str | os.PathLike[str]) -> Path:
     """
     path = Path(path)
     if path.is_dir():
-        state = path / "checkpoint"
-        if state.is_file():
-            text = state.read_text(errors="replace")
-            match = re.search(r'^model_checkpoint_path:\s*"((?:[^"\\]|\\.)*)"', text, re.M)
-            if match:
-                named = Path(match.group(1).encode().decode("unicode_escape"))
-                return named if named.is_absolute() else path / named
         indexes = sorted(path.glob("*.index"))
+        named = _state_file_prefix(path)
+        if named is not None:
+            if Path(f"{named}.index").is_file():
+                return named
+            # TensorFlow writes absolute paths: after the directory moved, the same name here.
+            moved = path / named.name
+            if Path(f"{moved}.index").is_file():
+                return moved
         if len(indexes) == 1:
             return indexes[0].with_suffix("")
         if not indexes:
             raise TFCheckpointError(
-                f"{path}: a directory without a TensorFlow checkpoint (no 'checkpoint' file and "
-                "no .index file); pass the checkpoint prefix, e.g. checkpoint/IROS18/pydnet"
+                f"{path}: a directory without a TensorFlow checkpoint (no .index file); pass "
+                "the checkpoint prefix, e.g. checkpoint/IROS18/pydnet"
             )
         names = ", ".join(p.name for p in indexes[:5])
         raise TFCheckpointError(
@@ -282,6 +304,25 @@ def resolve_prefix(path: str | os.PathLike[str]) -> Path:
     if match:
         return path.with_name(match.group(1))
     return path
+
+
+def _state_file_prefix(directory: Path) -> Path | None:
+    """The latest checkpoint named by TensorFlow's ``checkpoint`` state file (a text-format
+    CheckpointState proto) in ``directory``, or None if there is none or it cannot be read."""
+    state = directory / "checkpoint"
+    try:
+        text = state.read_bytes()
+    except OSError:
+        return None
+    match = re.search(rb'^model_checkpoint_path:\s*"((?:[^"\\]|\\.)*)"', text, re.M)
+    if match is None:
+        return None
+    try:  # text-format escapes (\", \\, octal, \x) to bytes; the bytes are the file name's
+        raw = codecs.escape_decode(match.group(1))[0]
+    except ValueError:
+        return None
+    named = Path(os.fsdecode(raw))
+    return named if named.is_absolute() else directory / named
 
 
 class TFCheckpoint:
@@ -346,18 +387,27 @@ class TFCheckpoint:
             _, pos = _varint(footer, pos, 40)
         except _Truncated:
             raise self._error("a corrupt table footer") from None
-        index_block = self._block(data, footer[start:pos], "index")
+        index_handle = footer[start:pos]
+        index_block = self._block(data, index_handle, "index")
         raw: list[tuple[bytes, bytes]] = []
+        # Data blocks follow one another in the file, each read once: a crafted index cannot make
+        # the reader revisit a block (and grow quadratically) or go back in key order.
+        block_end = 0
         try:
             for _, handle in _block_entries(index_block):
-                raw.extend(_block_entries(self._block(data, handle, "data")))
+                offset, _ = _varint(handle, 0, len(handle))
+                if offset < block_end:
+                    raise self._error(f"data blocks overlap or are out of order at {offset}")
+                block = self._block(data, handle, "data")
+                block_end = offset + len(block) + _BLOCK_TRAILER_SIZE
+                for key, value in _block_entries(block):
+                    if raw and key <= raw[-1][0]:
+                        raise self._error("the table's keys are not in strictly increasing order")
+                    raw.append((key, value))
         except _Truncated:
             raise self._error("a corrupt table block (bad entry lengths)") from None
         if not raw or raw[0][0] != b"":
             raise self._error("no bundle header (the entry with the empty key)")
-        keys = [key for key, _ in raw]
-        if any(a >= b for a, b in zip(keys, keys[1:])):
-            raise self._error("the table's keys are not in strictly increasing order")
         try:
             header = _proto_fields(raw[0][1])
             num_shards = _last_int(header, 1)
@@ -367,7 +417,7 @@ class TFCheckpoint:
                 raise _Truncated
             version = _proto_fields(version_bytes)
             min_consumer = _last_int(version, 2)
-            bad_consumers = [v for v in version.get(3, []) if isinstance(v, int)]
+            bad_consumers = _varints(version.get(3, []))
         except _Truncated:
             raise self._error("a corrupt bundle header") from None
         if not 1 <= num_shards <= 100000:
@@ -381,6 +431,8 @@ class TFCheckpoint:
             )
         entries: dict[str, BundleEntry] = {}
         for key, value in raw[1:]:
+            if key.startswith(b"\0"):
+                continue  # a slice of a partitioned variable, under its own encoded key
             try:
                 name = key.decode("utf-8")
             except UnicodeDecodeError:
@@ -416,10 +468,12 @@ class TFCheckpoint:
             dtype = _OTHER_DTYPES.get(code, f"dtype {code}")
         if any(d < 0 for d in shape):
             raise self._error(f"{name}: a negative dimension in shape {tuple(shape)}")
+        if len(shape) > _MAX_RANK or math.prod(max(d, 1) for d in shape) > _MAX_ELEMENTS:
+            raise self._error(f"{name}: an implausible shape {tuple(shape)}")
         if not 0 <= shard < num_shards:
             raise self._error(f"{name}: shard {shard}, but the header says {num_shards} shards")
-        if offset < 0 or size < 0:
-            raise self._error(f"{name}: a negative offset or size ({offset}, {size})")
+        if not (0 <= offset < _MAX_ELEMENTS and 0 <= size < _MAX_ELEMENTS):
+            raise self._error(f"{name}: an offset or size out of range ({offset}, {size})")
         entry = BundleEntry(name, dtype, tuple(shape), shard, offset, size, _unmask(crc), sliced)
         if entry.readable:
             itemsize = np.dtype(_DTYPES[code][1]).itemsize
@@ -467,9 +521,19 @@ class TFCheckpoint:
         if not entry.readable:
             raise TFCheckpointError(f"{name}: a {entry.dtype} tensor, which this reader skips")
         path = self.shard_path(entry.shard)
-        with open(path, "rb") as f:
-            f.seek(entry.offset)
-            data = f.read(entry.size)
+        try:
+            with open(path, "rb") as f:
+                available = os.fstat(f.fileno()).st_size
+                if entry.offset + entry.size > available:  # checked before allocating
+                    raise TFCheckpointError(
+                        f"{path}: {available} bytes, but {name} is at bytes {entry.offset} to "
+                        f"{entry.offset + entry.size}; the file is truncated or belongs to "
+                        "another checkpoint"
+                    )
+                f.seek(entry.offset)
+                data = f.read(entry.size)
+        except OSError as exc:
+            raise TFCheckpointError(f"{path}: cannot read {name}: {exc.strerror or exc}") from None
         if len(data) != entry.size:
             raise TFCheckpointError(f"{path}: truncated while reading {name}")
         if crc32c(data) != entry.crc32c:

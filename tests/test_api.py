@@ -332,6 +332,8 @@ def test_disparity_to_depth_default_width_is_the_maps() -> None:
         ((np.zeros((2, 2), np.float32), 0.5, "700"), {}, "focal must be a number"),
         ((np.zeros((2, 2), np.float32), 0.5, 700.0), {"width": 0}, "width must be a positive"),
         ((np.zeros((2, 2), np.float32), 0.5, 700.0), {"max_depth": -1}, "max_depth"),
+        ((np.zeros((2, 2), np.float32), 0.5, 700.0), {"max_depth": "80"}, "max_depth"),
+        ((np.zeros((2, 2), np.float32), 0.5, 700.0), {"max_depth": True}, "max_depth"),
     ],
 )
 def test_disparity_to_depth_refuses_bad_input(args, kwargs, message) -> None:

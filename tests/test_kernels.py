@@ -1124,3 +1124,12 @@ def test_every_kernel_is_covered():
     exposed = {n for n in dir(lib) if n.startswith("pyd_") and callable(getattr(lib, n))}
     assert exposed <= set(COVERED), f"kernels without a test: {sorted(exposed - set(COVERED))}"
     assert all(name in globals() for name in COVERED.values())
+
+
+def test_relu_head_nan_passes_through():
+    """NaN stays NaN, as torch.relu keeps it (and the sigmoid head does), rather than turning
+    into a plausible-looking 0."""
+    x = np.array([[np.nan, -1.0, 2.0]], dtype=np.float32)
+    out = np.empty(3, dtype=np.float32)
+    lib.pyd_relu_head(fptr(x), 1, 3, 1, 0.5, fptr(out), 1)
+    assert np.isnan(out[0]) and out[1] == 0.0 and out[2] == 1.0

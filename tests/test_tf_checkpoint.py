@@ -502,7 +502,7 @@ def _block(entries: list[tuple[bytes, bytes]]) -> bytes:
     return bytes(body)
 
 
-def _table(entries: list[tuple[bytes, bytes]]) -> bytes:
+def _table(entries: list[tuple[bytes, bytes]], repeat: int = 1) -> bytes:
     out = bytearray()
 
     def put(block: bytes) -> bytes:
@@ -512,7 +512,8 @@ def _table(entries: list[tuple[bytes, bytes]]) -> bytes:
 
     data_handle = put(_block(entries))
     meta_handle = put(_block([]))
-    index_handle = put(_block([(entries[-1][0] + b"\xff", data_handle)]))
+    separators = [entries[-1][0] + b"\xff" * (i + 1) for i in range(repeat)]
+    index_handle = put(_block([(key, data_handle) for key in separators]))
     footer = (meta_handle + index_handle).ljust(40, b"\0")
     return bytes(out + footer + (0xDB4775248B80FB57).to_bytes(8, "little"))
 
@@ -528,8 +529,9 @@ def _entry(dtype: int, shape: tuple[int, ...], offset: int, size: int, crc: int,
     return out
 
 
-def _header(shards: int = 1, endianness: int = 0, min_consumer: int = 0) -> bytes:
+def _header(shards: int = 1, endianness: int = 0, min_consumer: int = 0, bad: bytes = b"") -> bytes:
     version = _field(1, 0, 1) + (_field(2, 0, min_consumer) if min_consumer else b"")
+    version += _field(3, 2, bad) if bad else b""  # bad_consumers, packed as proto3 writes it
     return (
         _field(1, 0, shards)
         + (_field(2, 0, endianness) if endianness else b"")
@@ -566,6 +568,7 @@ def test_crafted_bundle_reads(tmp_path: Path) -> None:
     "entries,message",
     [
         ([(b"", _header(min_consumer=2))], "bundle readers of version 2"),
+        ([(b"", _header(bad=bytes([0, 1])))], "version 1"),  # this reader's version is bad
         ([(b"", _header(shards=0))], "0 shards"),
         ([(b"", _header(endianness=3))], "unknown endianness 3"),
         ([(b"a", _entry(1, (2,), 0, 8, 0))], "no bundle header"),
@@ -598,3 +601,75 @@ def test_crafted_unreadable_tensors(tmp_path: Path) -> None:
         ckpt.read("v")
     with pytest.raises(TFCheckpointError, match="checksum mismatch in tensor w"):
         ckpt.read("w")
+
+
+def test_crafted_repeated_block_handles_refused(tmp_path: Path) -> None:
+    """An index whose handles all name the same data block (reading it N times over would grow
+    quadratically with the file): refused at the second handle."""
+    prefix = tmp_path / "repeat"
+    entries = [(b"", _header()), (b"a", _entry(1, (2,), 0, 8, 0))]
+    Path(f"{prefix}.index").write_bytes(_table(entries, repeat=50))
+    with pytest.raises(TFCheckpointError, match="overlap or are out of order"):
+        TFCheckpoint(prefix, check_shards=False)
+
+
+def test_crafted_huge_tensor_refused_before_reading(tmp_path: Path) -> None:
+    """A 1 TB tensor in a 64-byte shard, index read without the shard check: read() compares
+    with the shard's size first instead of allocating."""
+    prefix = _write_bundle(tmp_path, [
+        (b"", _header()),
+        (b"a", _entry(1, (2**38,), 0, 2**40, 0)),
+    ], bytes(64))  # fmt: skip
+    ckpt = TFCheckpoint(prefix, check_shards=False)
+    with pytest.raises(TFCheckpointError, match="64 bytes, but a is at bytes 0 to 1099511627776"):
+        ckpt.read("a")
+    with pytest.raises(TFCheckpointError, match="truncated or belongs to another checkpoint"):
+        TFCheckpoint(prefix)
+
+
+def test_partitioned_variable_listed_not_fatal(tmp_path: Path) -> None:
+    """TensorFlow stores a partitioned variable as a sliced entry plus slice entries under
+    NUL-prefixed keys: the checkpoint stays readable, the variable is listed and refused."""
+    tf = _tf()
+    graph = tf.Graph()
+    with graph.as_default():
+        v1 = tf.compat.v1
+        whole_var = v1.get_variable("whole", [4, 3])
+        v1.get_variable("split", [6, 2], partitioner=v1.fixed_size_partitioner(3))
+        with v1.Session(graph=graph) as sess:
+            sess.run(v1.global_variables_initializer())
+            prefix = v1.train.Saver().save(sess, str(tmp_path / "p"), write_meta_graph=False)
+            whole = sess.run(whole_var.read_value())
+    ckpt = TFCheckpoint(prefix)
+    assert set(ckpt.entries) == {"whole", "split"}
+    assert ckpt.entries["split"].sliced and ckpt.entries["split"].shape == (6, 2)
+    assert np.array_equal(ckpt.read("whole"), whole)
+    with pytest.raises(TFCheckpointError, match="partitioned variable"):
+        ckpt.read("split")
+
+
+def test_state_file_after_the_directory_moved(tf_root: str, tmp_path: Path) -> None:
+    """TensorFlow's 'checkpoint' file holds absolute paths; in a moved (or downloaded)
+    directory the same name is found beside it. Non-ASCII names survive the text escapes."""
+    where = tmp_path / "caf\u00e9"
+    where.mkdir()
+    prefix = _copy(tf_root, where)
+    (where / "checkpoint").write_text(
+        'model_checkpoint_path: "/somewhere/else/model"\n', encoding="utf-8"
+    )
+    assert resolve_prefix(where) == prefix
+    escaped = "".join(f"\\{b:03o}" for b in str(prefix).encode())  # octal escapes, as TF may
+    (where / "checkpoint").write_text(f'model_checkpoint_path: "{escaped}"\n')
+    assert resolve_prefix(where) == prefix
+    (where / "checkpoint").write_text('model_checkpoint_path: "bad\\x"\n')
+    assert resolve_prefix(where) == prefix  # unreadable: the directory's single .index
+
+
+def test_cli_unwritable_output_exits_1(tf_root: str, tmp_path: Path) -> None:
+    prefix = _copy(tf_root, tmp_path)
+    (tmp_path / "out").mkdir()
+    run = subprocess.run(
+        [sys.executable, str(ROOT / "tools" / "convert.py"), str(prefix), str(tmp_path / "out")],
+        capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    assert run.returncode == 1 and "cannot write the output" in run.stderr

@@ -18,10 +18,19 @@ for a bad argument or a model that cannot be converted, 1 if the output cannot b
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
-from pydnet_engine.convert import CheckpointError, convert_checkpoint, convert_tf_checkpoint
+from pydnet_engine.convert import (
+    CheckpointError,
+    ConversionSummary,
+    descriptor_for_state_dict,
+    load_checkpoint,
+    state_dict_to_tensors,
+    tf_checkpoint_to_tensors,
+)
+from pydnet_engine.weights import Descriptor, parameter_count, write_weights
 
 
 def _input_size(text: str) -> tuple[int, int]:
@@ -104,18 +113,20 @@ def _kind(path: str) -> str:
     return "torch"
 
 
-def _convert(args: argparse.Namespace, kind: str):  # -> ConversionSummary
+def _read(args: argparse.Namespace, kind: str) -> tuple[Descriptor, dict, list[str]]:
+    """The descriptor, tensors and notes of the model; nothing is written yet."""
     size = args.input_size or (256, 512)
     if kind == "torch":
-        return convert_checkpoint(
-            args.model,
-            args.output,
+        obj = load_checkpoint(args.model)
+        desc = descriptor_for_state_dict(
+            obj,
             padding=args.padding or "torch",
             resize=args.resize,
             head=args.head or "sigmoid",
             input_size=size,
             untrained=args.untrained,
         )
+        return desc, state_dict_to_tensors(obj, desc), [f"PyTorch checkpoint {args.model}"]
     given = [f"--{n}" for n in ("padding", "resize") if getattr(args, n) is not None]
     if given:
         what = {"tensorflow": "a TensorFlow checkpoint", "onnx": "an ONNX graph"}[kind]
@@ -124,42 +135,41 @@ def _convert(args: argparse.Namespace, kind: str):  # -> ConversionSummary
             f"checkpoints only: {what} carries its own conventions"
         )
     if kind == "tensorflow":
-        return convert_tf_checkpoint(
-            args.model, args.output, head=args.head, input_size=size, untrained=args.untrained
+        return tf_checkpoint_to_tensors(
+            args.model, head=args.head, input_size=size, untrained=args.untrained
         )
     if args.head is not None:
         raise CheckpointError("--head applies to PyTorch and TensorFlow checkpoints only")
-    from pydnet_engine.onnx_io import convert_onnx
+    from pydnet_engine.onnx_io import onnx_to_weights
 
-    return convert_onnx(
-        args.model,
-        args.output,
-        input_size=args.input_size,
-        untrained=args.untrained or None,
-    )
+    return onnx_to_weights(args.model, input_size=args.input_size, untrained=args.untrained or None)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     kind = _kind(args.model)
+    # Reading and writing fail separately: a bad model exits 2, an unwritable output 1.
     try:
-        summary = _convert(args, kind)
-    except (CheckpointError, ImportError) as exc:  # OnnxImportError is a ValueError too
-        print(f"convert.py: error: {exc}", file=sys.stderr)
-        return 2
-    except ValueError as exc:
+        desc, tensors, notes = _read(args, kind)
+    except (ValueError, ImportError) as exc:  # CheckpointError, OnnxImportError, bad sizes
         print(f"convert.py: error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:
-        reading = exc.filename is not None and str(exc.filename).startswith(str(args.model))
-        if exc.filename is None:
-            message = str(exc)  # already says what it could not do
-        elif reading:
-            message = f"cannot read the model: {exc}"
-        else:
-            message = f"cannot write the output: {exc}"
-        print(f"convert.py: error: {message}", file=sys.stderr)
-        return 2 if reading else 1
+        print(f"convert.py: error: cannot read the model: {exc}", file=sys.stderr)
+        return 2
+    try:
+        write_weights(args.output, tensors, desc)
+    except OSError as exc:
+        print(f"convert.py: error: cannot write the output: {exc}", file=sys.stderr)
+        return 1
+    summary = ConversionSummary(
+        output=Path(args.output),
+        descriptor=desc,
+        tensor_count=len(tensors),
+        parameter_count=parameter_count(desc),
+        file_size=os.path.getsize(args.output),
+        notes=tuple(notes),
+    )
 
     d = summary.descriptor
     print(f"wrote {summary.output} ({summary.file_size} bytes)")

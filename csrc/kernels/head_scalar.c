@@ -29,7 +29,7 @@ void pyd_relu_head_worker(const float *input, int32_t height, int32_t width, int
     pyd_share((size_t)height * (size_t)width, thread, threads, &begin, &end);
     for (size_t i = begin; i < end; i++) {
         const float x = input[i * (size_t)in_stride];
-        output[i] = x > 0.0f ? scale * x : 0.0f;
+        output[i] = x > 0.0f ? scale * x : x == x ? 0.0f : x; /* NaN passes, as torch's relu */
     }
 }
 
