@@ -23,7 +23,7 @@ import dataclasses
 import math
 import os
 import tempfile
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable
@@ -66,6 +66,18 @@ _DATA_OPS = (
     "Conv, ConvTranspose, LeakyRelu, Concat, Pad, Slice, Gather, Split, Squeeze, Unsqueeze, "
     "Sigmoid, Relu, Mul, Resize, Identity"
 )
+# Constant folding limits. The shape arithmetic of a PyD-Net export folds tensors of a few dozen
+# elements; a bigger one is left unevaluated (an error only if the graph needs its value), so a
+# crafted graph cannot make the importer allocate gigabytes (ConstantOfShape([2**32]), ...).
+_MAX_FOLDED_ELEMENTS = 1_000_000
+_MAX_FOLDED_TOTAL = 8_000_000  # over the whole graph: bounds the memory and time of folding
+# The largest image-dependent tensor the shape evaluator accepts (its shapes are only arithmetic,
+# but Shape and Size must fit in int64): far beyond any PyD-Net, far below overflow.
+_MAX_DATA_ELEMENTS = 2**53
+# protobuf cannot parse a message of 2 GiB or more: a bigger .onnx file is refused unread.
+_MAX_ONNX_FILE = 2**31 - 1
+# External data a model may reference in total (a PyD-Net is a few megabytes of weights).
+_MAX_EXTERNAL_DATA = 4 * 2**30
 
 
 class OnnxImportError(ValueError):
@@ -89,15 +101,67 @@ def _import_onnx() -> Any:
 
 def _describe(node: Any) -> str:
     """How an error message names a node: its name if it has one, else its first output."""
+    op = node.op_type[:80]
     if node.name:
-        return f"node {node.name!r} ({node.op_type})"
-    output = node.output[0] if node.output else "?"
-    return f"the {node.op_type} node that computes {output!r}"
+        return f"node {node.name[:200]!r} ({op})"
+    output = node.output[0][:200] if node.output else "?"
+    return f"the {op} node that computes {output!r}"
 
 
-def _attributes(onnx: Any, node: Any) -> dict[str, Any]:
+def _axis(node: Any, axis: Any, rank: int) -> int:
+    """``axis`` of a tensor of rank ``rank`` (negative counts from the end), checked."""
+    axis = int(axis)
+    if not -rank <= axis < rank:
+        raise OnnxImportError(
+            f"{_describe(node)}: axis {axis} is out of range for a tensor of rank {rank}"
+        )
+    return axis + rank if axis < 0 else axis
+
+
+def _axes(node: Any, axes: Any, rank: int, what: str = "axes") -> list[int]:
+    """Distinct axes of a tensor of rank ``rank``, checked."""
+    out = [_axis(node, a, rank) for a in axes]
+    if len(set(out)) != len(out):
+        raise OnnxImportError(f"{_describe(node)}: {what} {list(axes)} repeat an axis")
+    return out
+
+
+def _attribute_types(onnx: Any, op_type: str, opset: int) -> dict[str, int] | None:
+    """The attribute types the operator set declares for ``op_type`` (None if it is not a
+    standard operator)."""
+    key = (op_type, opset)
+    if key not in _ATTRIBUTE_TYPES:
+        try:
+            schema = onnx.defs.get_schema(op_type, opset, "")
+            types = {name: int(a.type) for name, a in schema.attributes.items()}
+        except Exception:  # not a standard operator: refused later, by the code that meets it
+            types = None
+        _ATTRIBUTE_TYPES[key] = types
+    return _ATTRIBUTE_TYPES[key]
+
+
+_ATTRIBUTE_TYPES: dict[tuple[str, int], dict[str, int] | None] = {}
+
+
+def _attributes(onnx: Any, node: Any, opset: int) -> dict[str, Any]:
+    """A node's attributes by name, each of the type its schema declares (onnx.checker checks
+    this too; the importer does not rely on it)."""
     values: dict[str, Any] = {}
+    types = _attribute_types(onnx, node.op_type, opset)
     for attr in node.attribute:
+        if attr.name in values:
+            raise OnnxImportError(f"{_describe(node)}: the attribute {attr.name!r} is repeated")
+        expected = None if types is None else types.get(attr.name)
+        if types is not None and expected is None:
+            raise OnnxImportError(
+                f"{_describe(node)}: {node.op_type} has no attribute {attr.name!r} in opset {opset}"
+            )
+        if expected is not None and int(attr.type) != expected:
+            kind = onnx.AttributeProto.AttributeType.Name
+            raise OnnxImportError(
+                f"{_describe(node)}: the attribute {attr.name!r} is {kind(attr.type)}, expected "
+                f"{kind(expected)}"
+            )
         value = onnx.helper.get_attribute_value(attr)
         if isinstance(value, bytes):
             value = value.decode("utf-8", errors="replace")
@@ -167,6 +231,9 @@ class _Graph:
         self.alias: dict[str, str] = {}
         self.visited: set[int] = set()
         self.notes: list[str] = []
+        # The node being processed or recognised, for the message of an unexpected failure.
+        self.current: Any = None
+        self.folded = 0  # elements folded so far (_MAX_FOLDED_TOTAL)
 
         for tensor in graph.initializer:
             try:
@@ -199,8 +266,13 @@ class _Graph:
         self.working_hw = working
         self.shapes[self.input_name] = (batch, 3, *working)
         self.data.add(self.input_name)
+
+    def build(self) -> None:
+        """The pass over the nodes: constants folded, data shapes computed."""
         for node in self.nodes:
+            self.current = node
             self._process(node)
+        self.current = None
         if self.resolve(self.output_name) not in self.data:
             raise OnnxImportError(
                 f"the graph output {self.output_name!r} does not depend on the image input"
@@ -225,6 +297,13 @@ class _Graph:
             raise OnnxImportError(
                 f"the graph input {name!r} has rank {len(dims)}, expected N x 3 x H x W (NCHW)"
             )
+        for axis, dim in enumerate(dims):
+            if dim is not None and not 0 < dim <= MAX_INPUT_SIZE:
+                raise OnnxImportError(
+                    f"the graph input {name!r} has the shape "
+                    f"{'x'.join('?' if d is None else str(d) for d in dims)}: its dimension "
+                    f"{axis} is {dim}, a static dimension must be between 1 and {MAX_INPUT_SIZE}"
+                )
         if dims[1] not in (None, 3):
             raise OnnxImportError(
                 f"the graph input {name!r} has {dims[1]} channels, expected 3 (RGB, NCHW); an "
@@ -278,6 +357,11 @@ class _Graph:
             return None
         return self.const(node.input[index], node, what)
 
+    def required_const(self, node: Any, index: int, what: str) -> np.ndarray:
+        if len(node.input) <= index or not node.input[index]:
+            raise OnnxImportError(f"{_describe(node)}: its {what} (input {index}) is missing")
+        return self.const(node.input[index], node, what)
+
     def shape(self, name: str) -> tuple[int, ...]:
         return self.shapes[self.resolve(name)]
 
@@ -291,7 +375,7 @@ class _Graph:
                 f"{_describe(node)} is in the operator domain {node.domain!r}; a PyD-Net graph "
                 "uses standard ONNX operators only"
             )
-        self.attrs[id(node)] = _attributes(self.onnx, node)
+        self.attrs[id(node)] = _attributes(self.onnx, node, self.opset)
         inputs = [self.resolve(i) for i in node.input if i]
         for name in inputs:
             if name not in self.data and name not in self.values:
@@ -304,14 +388,23 @@ class _Graph:
                 self.producer[name] = node
         is_data = any(name in self.data for name in inputs)
         if not is_data:
+            results: list[np.ndarray | _Unavailable]
             try:
-                results = self._evaluate(node)
+                # Integer division by zero is an error (ONNX leaves it undefined); float
+                # overflow and NaNs are left to whatever needs the value.
+                with np.errstate(divide="raise", over="ignore", invalid="ignore", under="ignore"):
+                    results = list(self._evaluate(node))
+                if node.op_type not in ("Constant", "Identity"):
+                    for value in results:
+                        self._fold_check(node, np.shape(value))
+                        self.folded += int(np.size(value))
             except _UnavailableInput as exc:
                 results = [exc.root] * len(node.output)
             except OnnxImportError as exc:
                 results = [_Unavailable(str(exc))] * len(node.output)
-            except Exception as exc:  # numpy refusing the arithmetic
-                results = [_Unavailable(f"{_describe(node)} cannot be evaluated ({exc})")] * len(
+            except Exception as exc:  # numpy refusing the arithmetic (MemoryError included)
+                reason = " ".join(str(exc).split())[:200] or type(exc).__name__
+                results = [_Unavailable(f"{_describe(node)} cannot be evaluated ({reason})")] * len(
                     node.output
                 )
             for name, value in zip(node.output, results):
@@ -319,12 +412,14 @@ class _Graph:
                     self.values[name] = value
             return
         if node.op_type in ("Shape", "Size"):
+            if not node.input or self.resolve(node.input[0]) not in self.data:
+                raise OnnxImportError(f"{_describe(node)}: expected one input")
             shape = self.shape(node.input[0])
             if node.op_type == "Size":
                 value = np.array(math.prod(shape), dtype=np.int64)
             else:
                 attrs = self.attrs[id(node)]
-                start, end = attrs.get("start", 0), attrs.get("end", len(shape))
+                start, end = int(attrs.get("start", 0)), int(attrs.get("end", len(shape)))
                 value = np.array(shape[slice(start, end)], dtype=np.int64)
             self.values[node.output[0]] = value
             return
@@ -336,17 +431,56 @@ class _Graph:
             if name in self.data:
                 self.consumers.setdefault(name, []).append(node)
         shapes = self._data_shapes(node)
+        if len(shapes) != len(node.output):
+            raise OnnxImportError(
+                f"{_describe(node)}: has {len(node.output)} outputs, {len(shapes)} expected"
+            )
         for name, shape in zip(node.output, shapes):
+            shape = tuple(int(d) for d in shape)
+            if not shape:
+                raise OnnxImportError(
+                    f"{_describe(node)}: reduces the image's features to a scalar; a PyD-Net "
+                    "graph keeps N x C x H x W feature maps"
+                )
+            if any(d <= 0 for d in shape) or math.prod(shape) > _MAX_DATA_ELEMENTS:
+                raise OnnxImportError(
+                    f"{_describe(node)}: its output would have the shape "
+                    f"{'x'.join(map(str, shape))}, "
+                    + (
+                        "with an empty or negative dimension"
+                        if any(d <= 0 for d in shape)
+                        else "far too large for any PyD-Net"
+                    )
+                )
             if name:
                 self.data.add(name)
                 self.shapes[name] = shape
+
+    def _fold_check(self, node: Any, shape: Sequence[int]) -> None:
+        """Refuses (as unavailable) folding a constant of ``shape``: too big for shape
+        arithmetic, or past the graph's budget."""
+        dims = [int(d) for d in shape]
+        if any(d < 0 for d in dims):
+            raise OnnxImportError(f"{_describe(node)}: a negative dimension in the shape {dims}")
+        size = math.prod(dims)
+        if size > _MAX_FOLDED_ELEMENTS:
+            raise OnnxImportError(
+                f"{_describe(node)} computes a constant of {size} elements, more than the "
+                f"{_MAX_FOLDED_ELEMENTS} the importer folds (a PyD-Net graph's shape arithmetic "
+                "uses a few dozen)"
+            )
+        if self.folded + size > _MAX_FOLDED_TOTAL:
+            raise OnnxImportError(
+                f"{_describe(node)}: the graph's constant folding exceeds {_MAX_FOLDED_TOTAL} "
+                "elements in all (a PyD-Net graph's shape arithmetic uses a few hundred)"
+            )
 
     def _evaluate(self, node: Any) -> list[np.ndarray]:
         """Constant folding of the integer and shape operators exporters emit."""
         op, attrs = node.op_type, self.attrs[id(node)]
 
         def arg(i: int) -> np.ndarray:
-            return self.const(node.input[i], node, f"input {i}")
+            return self.required_const(node, i, f"input {i}")
 
         def opt(i: int) -> np.ndarray | None:
             return self.optional_const(node, i, f"input {i}")
@@ -372,9 +506,12 @@ class _Graph:
             return [arg(0).astype(dtype)]
         if op == "ConstantOfShape":
             fill = self._to_array(attrs["value"]) if "value" in attrs else np.zeros(1, np.float32)
-            return [np.full(tuple(int(d) for d in arg(0)), fill.reshape(-1)[0], dtype=fill.dtype)]
+            shape = tuple(_ints(arg(0)))
+            self._fold_check(node, shape)
+            return [np.full(shape, fill.reshape(-1)[0], dtype=fill.dtype)]
         if op == "Concat":
             parts = [self.const(i, node, "input") for i in node.input if i]
+            self._fold_check(node, [sum(int(p.size) for p in parts)])
             return [np.concatenate(parts, axis=int(attrs["axis"]))]
         if op == "Reshape":
             data, shape = arg(0), [int(d) for d in arg(1)]
@@ -391,7 +528,10 @@ class _Graph:
                 return [np.expand_dims(data, tuple(int(a) for a in axes))]
             return [np.squeeze(data, None if axes is None else tuple(int(a) for a in axes))]
         if op == "Gather":
-            return [np.take(arg(0), arg(1).astype(np.int64), axis=int(attrs.get("axis", 0)))]
+            data, indices = arg(0), arg(1)
+            axis = _axis(node, attrs.get("axis", 0), data.ndim)
+            self._fold_check(node, [*data.shape[:axis], *indices.shape, *data.shape[axis + 1 :]])
+            return [np.take(data, indices.astype(np.int64), axis=axis)]
         if op == "Slice":
             data = arg(0)
             index = [slice(None)] * data.ndim
@@ -400,10 +540,17 @@ class _Graph:
             return [data[tuple(index)]]
         if op == "Range":
             start, limit, delta = arg(0), arg(1), arg(2)
+            first, last, step = (float(np.asarray(v).reshape(-1)[0]) for v in (start, limit, delta))
+            if step == 0 or not all(math.isfinite(v) for v in (first, last, step)):
+                raise OnnxImportError(f"{_describe(node)}: a range {first}:{last}:{step}")
+            self._fold_check(node, [max(math.ceil((last - first) / step), 0)])
             return [np.arange(start, limit, delta, dtype=start.dtype)]
         if op == "Expand":
-            data, shape = arg(0), tuple(int(d) for d in arg(1))
-            return [data * np.ones(shape, dtype=data.dtype)]
+            data, shape = arg(0), tuple(_ints(arg(1)))
+            self._fold_check(node, shape)
+            out = np.broadcast_shapes(data.shape, shape)
+            self._fold_check(node, out)
+            return [np.broadcast_to(data, out).copy()]
         unary: dict[str, Callable[[np.ndarray], np.ndarray]] = {
             "Neg": np.negative,
             "Abs": np.abs,
@@ -431,6 +578,7 @@ class _Graph:
         }
         if op in binary:
             a, b = arg(0), arg(1)
+            self._fold_check(node, np.broadcast_shapes(a.shape, b.shape))
             result = np.asarray(binary[op](a, b))
             if op not in ("Equal", "Less", "Greater", "LessOrEqual", "GreaterOrEqual", "And", "Or"):
                 result = result.astype(np.result_type(a, b))
@@ -438,12 +586,15 @@ class _Graph:
         if op in ("Max", "Min"):
             parts = [self.const(i, node, "input") for i in node.input if i]
             fn = np.maximum if op == "Max" else np.minimum
+            self._fold_check(node, np.broadcast_shapes(*(p.shape for p in parts)))
             result = parts[0]
             for part in parts[1:]:
                 result = fn(result, part)
             return [result]
         if op == "Where":
-            return [np.where(arg(0), arg(1), arg(2))]
+            cond, a, b = arg(0), arg(1), arg(2)
+            self._fold_check(node, np.broadcast_shapes(cond.shape, a.shape, b.shape))
+            return [np.where(cond, a, b)]
         raise OnnxImportError(
             f"{_describe(node)}: the importer does not evaluate {node.op_type} in shape arithmetic"
         )
@@ -469,8 +620,16 @@ class _Graph:
                     "only multiplies the head's output by a constant scale"
                 )
             other = [i for i in node.input if self.resolve(i) not in self.data]
+            if not other:
+                raise OnnxImportError(f"{_describe(node)}: expected a constant scale to multiply")
             scale = self.const(other[0], node, "scale")
-            out = np.broadcast_shapes(self.shape(data[0]), scale.shape)
+            try:
+                out = np.broadcast_shapes(self.shape(data[0]), scale.shape)
+            except ValueError:
+                raise OnnxImportError(
+                    f"{_describe(node)}: its scale of shape {scale.shape} does not broadcast to "
+                    f"the shape {self.shape(data[0])}"
+                ) from None
             return [tuple(int(d) for d in out)]
         if op == "Pad":
             pads = _pad_amounts(self, node, len(x))
@@ -478,15 +637,14 @@ class _Graph:
         if op in ("Conv", "ConvTranspose"):
             return [_conv_output_shape(self, node, x)]
         if op == "Concat":
-            shapes = [self.shape(i) for i in node.input if i]
             for name in node.input:
                 if name and self.resolve(name) not in self.data:
                     raise OnnxImportError(
                         f"{_describe(node)}: concatenates the constant {name!r}; a PyD-Net graph "
                         "concatenates two feature maps"
                     )
-            axis = int(attrs.get("axis", 0))
-            axis = axis + len(shapes[0]) if axis < 0 else axis
+            shapes = [self.shape(i) for i in node.input if i]
+            axis = _axis(node, attrs.get("axis", 0), len(shapes[0]))
             first = list(shapes[0])
             for shape in shapes[1:]:
                 if len(shape) != len(first) or any(
@@ -504,20 +662,15 @@ class _Graph:
                 out[axis] = len(range(*slice(start, end, step).indices(x[axis])))
             return [tuple(out)]
         if op == "Gather":
-            indices = self.const(node.input[1], node, "indices")
-            axis = int(attrs.get("axis", 0)) % len(x)
+            axis = _axis(node, attrs.get("axis", 0), len(x))
+            indices = _gather_indices(self, node, x[axis])
             return [(*x[:axis], *indices.shape, *x[axis + 1 :])]
         if op == "Split":
-            axis = int(attrs.get("axis", 0)) % len(x)
+            axis = _axis(node, attrs.get("axis", 0), len(x))
             sizes = _split_sizes(self, node, x[axis])
             return [tuple(s if i == axis else d for i, d in enumerate(x)) for s in sizes]
         if op in ("Unsqueeze", "Squeeze"):
-            value = self.optional_const(node, 1, "axes")
-            axes = attrs.get("axes") if value is None else [int(a) for a in value]
-            dummy = np.empty(x, dtype=np.uint8)
-            if op == "Unsqueeze":
-                return [np.expand_dims(dummy, tuple(int(a) for a in axes)).shape]
-            return [np.squeeze(dummy, None if axes is None else tuple(int(a) for a in axes)).shape]
+            return [_squeeze_shape(self, node, x)]
         if op == "Resize":
             return [_resize_output_shape(self, node, x)]
         raise OnnxImportError(
@@ -540,6 +693,47 @@ def _ints(values: Any) -> list[int]:
     return [int(v) for v in np.asarray(values).reshape(-1)]
 
 
+def _gather_indices(g: _Graph, node: Any, length: int) -> np.ndarray:
+    """The constant indices of a Gather on an axis of ``length``, checked to be in range."""
+    indices = g.required_const(node, 1, "indices")
+    if indices.dtype.kind not in "iu":
+        raise OnnxImportError(f"{_describe(node)}: its indices are {indices.dtype}, not integers")
+    if indices.size and not (-length <= int(indices.min()) and int(indices.max()) < length):
+        raise OnnxImportError(
+            f"{_describe(node)}: indices {_ints(indices)[:8]} are out of range for an axis of "
+            f"length {length}"
+        )
+    return indices
+
+
+def _squeeze_axes(g: _Graph, node: Any) -> list[int] | None:
+    """The axes of a Squeeze or Unsqueeze (an input from opset 13, else an attribute)."""
+    value = g.optional_const(node, 1, "axes")
+    axes = g.attrs[id(node)].get("axes") if value is None else _ints(value)
+    return None if axes is None else [int(a) for a in axes]
+
+
+def _squeeze_shape(g: _Graph, node: Any, x: tuple[int, ...]) -> tuple[int, ...]:
+    """The output shape of a Squeeze or Unsqueeze of a tensor of shape ``x``, by arithmetic."""
+    axes = _squeeze_axes(g, node)
+    if node.op_type == "Unsqueeze":
+        if not axes:
+            raise OnnxImportError(f"{_describe(node)}: an Unsqueeze without axes")
+        rank = len(x) + len(axes)
+        inserted = set(_axes(node, axes, rank))
+        rest = iter(x)
+        return tuple(1 if i in inserted else next(rest) for i in range(rank))
+    if axes is None:
+        return tuple(d for d in x if d != 1)
+    removed = set(_axes(node, axes, len(x)))
+    for axis in sorted(removed):
+        if x[axis] != 1:
+            raise OnnxImportError(
+                f"{_describe(node)}: squeezes axis {axis} of the shape {x}, which is not 1"
+            )
+    return tuple(d for i, d in enumerate(x) if i not in removed)
+
+
 def _slice_params(g: _Graph, node: Any, rank: int) -> list[tuple[int, int, int, int]]:
     """(axis, start, end, step) of a Slice, from its inputs (opset >= 10) or attributes."""
     attrs = g.attrs[id(node)]
@@ -548,8 +742,8 @@ def _slice_params(g: _Graph, node: Any, rank: int) -> list[tuple[int, int, int, 
         axes = list(attrs.get("axes", range(len(starts))))
         steps = [1] * len(starts)
     else:
-        starts = _ints(g.const(node.input[1], node, "starts"))
-        ends = _ints(g.const(node.input[2], node, "ends"))
+        starts = _ints(g.required_const(node, 1, "starts"))
+        ends = _ints(g.required_const(node, 2, "ends"))
         axes_value = g.optional_const(node, 3, "axes")
         steps_value = g.optional_const(node, 4, "steps")
         axes = list(range(len(starts))) if axes_value is None else _ints(axes_value)
@@ -557,10 +751,10 @@ def _slice_params(g: _Graph, node: Any, rank: int) -> list[tuple[int, int, int, 
     if not len(starts) == len(ends) == len(axes) == len(steps):
         raise OnnxImportError(f"{_describe(node)}: starts, ends, axes and steps differ in length")
     out = []
-    for axis, start, end, step in zip(axes, starts, ends, steps):
+    for axis, start, end, step in zip(_axes(node, axes, rank), starts, ends, steps):
         if step == 0:
             raise OnnxImportError(f"{_describe(node)}: a slice step of 0")
-        out.append((axis % rank, start, end, step))
+        out.append((axis, int(start), int(end), int(step)))
     return out
 
 
@@ -573,9 +767,11 @@ def _split_sizes(g: _Graph, node: Any, length: int) -> list[int]:
         sizes = [int(s) for s in attrs["split"]]
     else:
         count = int(attrs.get("num_outputs", len(node.output)))
+        if count < 1:
+            raise OnnxImportError(f"{_describe(node)}: a split into {count} outputs")
         chunk = -(-length // count)
         sizes = [min(chunk, length - i * chunk) for i in range(count)]
-    if sum(sizes) != length or len(sizes) != len(node.output):
+    if sum(sizes) != length or len(sizes) != len(node.output) or any(s < 0 for s in sizes):
         raise OnnxImportError(f"{_describe(node)}: split sizes {sizes} do not fit {length}")
     return sizes
 
@@ -588,9 +784,9 @@ def _pad_amounts(g: _Graph, node: Any, rank: int) -> list[tuple[int, int]]:
         pads = [int(p) for p in attrs["pads"]]
         axes = list(range(rank))
     else:
-        pads = _ints(g.const(node.input[1], node, "pads"))
+        pads = _ints(g.required_const(node, 1, "pads"))
         axes_value = g.optional_const(node, 3, "axes")
-        axes = list(range(rank)) if axes_value is None else [a % rank for a in _ints(axes_value)]
+        axes = list(range(rank)) if axes_value is None else _axes(node, _ints(axes_value), rank)
     if len(pads) != 2 * len(axes):
         raise OnnxImportError(f"{_describe(node)}: {len(pads)} pads for {len(axes)} axes")
     amounts = [(0, 0)] * rank
@@ -611,9 +807,11 @@ def _pad_mode_and_value(g: _Graph, node: Any) -> tuple[str, float]:
 
 
 def _conv_attrs(g: _Graph, node: Any, kernel: Sequence[int]) -> dict[str, Any]:
+    """A Conv's or ConvTranspose's attributes with their defaults, each checked to have one
+    entry per spatial axis (two for pads) and a meaningful sign."""
     attrs = g.attrs[id(node)]
     spatial = len(kernel)
-    return {
+    a = {
         "strides": [int(s) for s in attrs.get("strides", [1] * spatial)],
         "dilations": [int(d) for d in attrs.get("dilations", [1] * spatial)],
         "group": int(attrs.get("group", 1)),
@@ -623,6 +821,23 @@ def _conv_attrs(g: _Graph, node: Any, kernel: Sequence[int]) -> dict[str, Any]:
         "output_padding": [int(p) for p in attrs.get("output_padding", [0] * spatial)],
         "output_shape": attrs.get("output_shape"),
     }
+    for name, count, least in (
+        ("strides", spatial, 1),
+        ("dilations", spatial, 1),
+        ("kernel_shape", spatial, 1),
+        ("pads", 2 * spatial, 0),
+        ("output_padding", spatial, 0),
+    ):
+        values = a[name]
+        if len(values) != count or any(v < least for v in values):
+            sign = "positive" if least else "non-negative"
+            raise OnnxImportError(
+                f"{_describe(node)}: {name} {values}; a {spatial}-D convolution has {count} "
+                f"{sign} {name}"
+            )
+    if a["group"] < 1:
+        raise OnnxImportError(f"{_describe(node)}: group = {a['group']}")
+    return a
 
 
 def _conv_pads(node: Any, a: dict[str, Any], hw: Sequence[int], kernel: Sequence[int]) -> list[int]:
@@ -643,7 +858,7 @@ def _conv_pads(node: Any, a: dict[str, Any], hw: Sequence[int], kernel: Sequence
 
 
 def _conv_output_shape(g: _Graph, node: Any, x: tuple[int, ...]) -> tuple[int, ...]:
-    weight = g.const(node.input[1], node, "weight")
+    weight = g.required_const(node, 1, "weight")
     if weight.ndim != 4 or len(x) != 4:
         raise OnnxImportError(
             f"{_describe(node)}: a 2-D convolution of an N x C x H x W tensor was expected, got "
@@ -660,6 +875,8 @@ def _conv_output_shape(g: _Graph, node: Any, x: tuple[int, ...]) -> tuple[int, .
             f"{list(weight.shape[2:])}"
         )
     kernel, strides = weight.shape[2:], a["strides"]
+    if min(weight.shape) < 1:
+        raise OnnxImportError(f"{_describe(node)}: its weight has the empty shape {weight.shape}")
     if node.op_type == "Conv":
         if weight.shape[1] != x[1]:
             raise OnnxImportError(
@@ -701,7 +918,7 @@ def _resize_params(g: _Graph, node: Any, x: tuple[int, ...]) -> tuple[str, tuple
         raise OnnxImportError(f"{_describe(node)}: keep_aspect_ratio_policy must be 'stretch'")
     transform = str(attrs.get("coordinate_transformation_mode", "half_pixel"))
     rank = len(x)
-    axes = [int(a) % rank for a in attrs.get("axes", range(rank))]
+    axes = _axes(node, attrs.get("axes", range(rank)), rank)
     if g.opset < 11:
         sizes, scales = None, g.optional_const(node, 1, "scales")
     else:
@@ -719,7 +936,13 @@ def _resize_params(g: _Graph, node: Any, x: tuple[int, ...]) -> tuple[str, tuple
         if len(values) != len(axes):
             raise OnnxImportError(f"{_describe(node)}: {len(values)} scales for {len(axes)} axes")
         for axis, scale in zip(axes, values):
-            out[axis] = math.floor(x[axis] * scale)
+            if not (math.isfinite(scale) and scale > 0):
+                raise OnnxImportError(
+                    f"{_describe(node)}: scales {values}; each scale must be finite and positive"
+                )
+            # A scale of 2**62 already gives an absurd shape (refused): clamping keeps the
+            # product finite.
+            out[axis] = math.floor(x[axis] * min(scale, 2.0**62))
     else:
         raise OnnxImportError(f"{_describe(node)}: neither sizes nor scales is given")
     if any(d <= 0 for d in out):
@@ -733,8 +956,15 @@ def _resize_output_shape(g: _Graph, node: Any, x: tuple[int, ...]) -> tuple[int,
 
 def _parse_size(text: str, where: str) -> tuple[int, int]:
     parts = text.lower().split("x")
-    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
-        raise OnnxImportError(f"{where} is {text!r}, expected HEIGHTxWIDTH such as 256x512")
+    if (
+        len(parts) != 2
+        or not all(p.strip().isascii() and p.strip().isdigit() for p in parts)
+        or not all(0 < int(p) <= MAX_INPUT_SIZE for p in parts)
+    ):
+        raise OnnxImportError(
+            f"{where} is {text[:40]!r}, expected HEIGHTxWIDTH such as 256x512, each between 1 "
+            f"and {MAX_INPUT_SIZE}"
+        )
     return int(parts[0]), int(parts[1])
 
 
@@ -752,6 +982,7 @@ def _only_consumer(g: _Graph, tensor: str, after: Any, expected: str) -> Any:
         raise OnnxImportError(
             f"the output of {_describe(after)} is not used, expected {expected} to read it"
         )
+    g.current = consumers[0]
     if len(consumers) > 1:
         names = ", ".join(_describe(c) for c in consumers)
         raise OnnxImportError(
@@ -778,9 +1009,15 @@ def _check_float(node: Any, weight: np.ndarray, bias: np.ndarray | None) -> None
 
 
 def _starts_stride2_conv(g: _Graph, node: Any) -> bool:
-    if node.op_type == "Pad":
+    """Whether ``node`` is a stride-2 Conv, or a chain of Pad nodes (each read by one node only)
+    that ends in one."""
+    seen: set[int] = set()
+    while node.op_type == "Pad" and id(node) not in seen:
+        seen.add(id(node))
         consumers = g.data_consumers(node.output[0])
-        return len(consumers) == 1 and _starts_stride2_conv(g, consumers[0])
+        if len(consumers) != 1:
+            return False
+        node = consumers[0]
     if node.op_type != "Conv":
         return False
     return [int(s) for s in g.attrs[id(node)].get("strides", [1, 1])] == [2, 2]
@@ -796,12 +1033,14 @@ class _Recogniser:
 
     def visit(self, node: Any) -> None:
         self.g.visited.add(id(node))
+        self.g.current = node
 
     def conv(self, tensor: str, after: Any, stride: int, role: str, node: Any = None) -> _Conv:
         g = self.g
         expected = f"a 3x3 stride-{stride} Conv (optionally after a Pad), {role}"
         if node is None:
             node = _only_consumer(g, tensor, after, expected)
+        g.current = node
         pad_node = None
         input_hw = g.shape(tensor)[2:]
         pad_amounts = [(0, 0)] * 4
@@ -826,7 +1065,7 @@ class _Recogniser:
             pad_node.output[0] if pad_node is not None else tensor
         ):
             raise OnnxImportError(f"{_describe(node)}: expected {expected}")
-        weight = g.const(node.input[1], node, "weight")
+        weight = g.required_const(node, 1, "weight")
         bias = g.optional_const(node, 2, "bias")
         _check_float(node, weight, bias)
         a = _conv_attrs(g, node, weight.shape[2:])
@@ -969,7 +1208,7 @@ def _recognise(g: _Graph) -> _Recognised:
             )
         up = _only_consumer(g, t, disp6.node, f"the ConvTranspose L{level}.upsampler")
         up_role = f"L{level}.upsampler"
-        weight = g.const(up.input[1], up, "weight")
+        weight = g.required_const(up, 1, "weight")
         bias = g.optional_const(up, 2, "bias")
         _check_float(up, weight, bias)
         a = _conv_attrs(g, up, weight.shape[2:])
@@ -1090,7 +1329,7 @@ def _recognise_head(
             _only_consumer(g, tensor, g.producer[g.resolve(tensor)], "the disparity head")
         if not users or users[0].op_type not in (*selection_ops, "Sigmoid", "Relu", "Mul"):
             break
-        node = users[0]
+        node = g.current = users[0]
         op = node.op_type
         if op in selection_ops:
             if op == "Slice":
@@ -1106,19 +1345,24 @@ def _recognise_head(
                             f"{_describe(node)}: slices axis {axis}; the head only selects channels"
                         )
             elif op == "Gather":
-                axis = int(g.attrs[id(node)].get("axis", 0)) % rank
-                indices = g.const(node.input[1], node, "indices")
-                if not has_channel_axis or axis != 1 or indices.ndim > 1:
+                axis = _axis(node, g.attrs[id(node)].get("axis", 0), rank)
+                if not has_channel_axis or axis != 1:
                     raise OnnxImportError(
                         f"{_describe(node)}: gathers along axis {axis}; the head only selects "
                         "channels"
+                    )
+                indices = _gather_indices(g, node, len(channels))
+                if indices.ndim > 1:
+                    raise OnnxImportError(
+                        f"{_describe(node)}: gathers channels with {indices.ndim}-D indices; the "
+                        "head only selects channels"
                     )
                 picked = [int(i) % len(channels) for i in indices.reshape(-1)]
                 channels = [channels[j] for j in picked]
                 if indices.ndim == 0:
                     has_channel_axis = False
             elif op == "Split":
-                axis = int(g.attrs[id(node)].get("axis", 0)) % rank
+                axis = _axis(node, g.attrs[id(node)].get("axis", 0), rank)
                 used = [
                     j
                     for j, name in enumerate(node.output)
@@ -1135,9 +1379,7 @@ def _recognise_head(
                 tensor = node.output[used[0]]
                 continue
             else:  # Unsqueeze / Squeeze
-                value = g.optional_const(node, 1, "axes")
-                axes = g.attrs[id(node)].get("axes") if value is None else _ints(value)
-                axes = [] if axes is None else [int(a) for a in axes]
+                axes = _squeeze_axes(g, node) or []
                 if op == "Unsqueeze" and not has_channel_axis and axes in ([1], [-3]):
                     has_channel_axis = True
                 elif op == "Squeeze" and has_channel_axis and len(channels) == 1 and axes == [1]:
@@ -1288,6 +1530,7 @@ def _padding_convention(g: _Graph, convs: list[_Conv]) -> tuple[str, str]:
     candidates = {"torch", "tf_same"}
     decided_by: _Conv | None = None
     for conv in convs:
+        g.current = conv.node
         (top, bottom) = _same(conv.input_hw[0], conv.stride)
         (left, right) = _same(conv.input_hw[1], conv.stride)
         fits = set()
@@ -1342,12 +1585,23 @@ def _load_model(onnx: Any, model_or_path: Any) -> tuple[Any, str]:
         raise OnnxImportError(f"{path}: no such ONNX file")
     if not path.is_file():
         raise OnnxImportError(f"{path}: not a file; pass the .onnx file itself")
+    size = path.stat().st_size
+    if size > _MAX_ONNX_FILE:
+        raise OnnxImportError(
+            f"{path}: {size} bytes, more than an ONNX file can hold (2 GiB, protobuf's limit; a "
+            "bigger model stores its weights as external data); a PyD-Net is a few megabytes"
+        )
     try:
-        model = onnx.load(str(path))
+        # External data is loaded only after its size is known (a crafted model could point
+        # every tensor at the whole of a huge file).
+        model = onnx.load(str(path), load_external_data=False)
+        _load_external_data(onnx, model, path)
     except OSError:
         raise
     except Exception as exc:  # protobuf DecodeError, missing external data, ...
-        reason = " ".join(str(exc).split()) or type(exc).__name__
+        if isinstance(exc, OnnxImportError):
+            raise
+        reason = " ".join(str(exc).split())[:400] or type(exc).__name__
         raise OnnxImportError(
             f"{path}: not a readable ONNX model ({reason}); is the file complete, and is it an "
             ".onnx file?"
@@ -1355,6 +1609,53 @@ def _load_model(onnx: Any, model_or_path: Any) -> tuple[Any, str]:
     if not model.HasField("graph") or not model.graph.node:
         raise OnnxImportError(f"{path}: not an ONNX model (it holds no graph)")
     return model, str(path)
+
+
+def _load_external_data(onnx: Any, model: Any, path: Path) -> None:
+    """Loads the external data of ``model`` (read from ``path``) once its total size is known
+    to be sensible."""
+    from onnx.external_data_helper import (
+        ExternalDataInfo,
+        load_external_data_for_tensor,
+        uses_external_data,
+    )
+
+    external = [t for t in _model_tensors(model) if uses_external_data(t)]
+    total = 0
+    for tensor in external:
+        info = ExternalDataInfo(tensor)
+        if info.length is not None:
+            total += int(info.length)
+        else:
+            location = path.parent / info.location
+            if location.is_file():
+                total += max(location.stat().st_size - int(info.offset or 0), 0)
+        if total > _MAX_EXTERNAL_DATA:
+            raise OnnxImportError(
+                f"{path}: its tensors reference more than {_MAX_EXTERNAL_DATA // 2**30} GiB of "
+                f"external data (the initializer {tensor.name!r} reaches past it); a PyD-Net is "
+                "a few megabytes"
+            )
+    for tensor in external:
+        load_external_data_for_tensor(tensor, str(path.parent))
+
+
+def _model_tensors(model: Any) -> Iterator[Any]:
+    """Every TensorProto of a model: initializers and attributes, subgraphs included."""
+    graphs = [model.graph]
+    while graphs:
+        graph = graphs.pop()
+        yield from graph.initializer
+        for sparse in graph.sparse_initializer:
+            yield from (sparse.values, sparse.indices)
+        for node in graph.node:
+            for attr in node.attribute:
+                if attr.HasField("t"):
+                    yield attr.t
+                yield from attr.tensors
+                if attr.HasField("g"):
+                    graphs.append(attr.g)
+                graphs.extend(attr.graphs)
 
 
 def onnx_to_weights(
@@ -1381,7 +1682,41 @@ def onnx_to_weights(
         raise OnnxImportError(f"{where} is not a valid ONNX model: {reason}") from None
     if input_size is not None:
         input_size = (int(input_size[0]), int(input_size[1]))
-    g = _Graph(onnx, model, input_size)
+        if not all(0 < s <= MAX_INPUT_SIZE for s in input_size):
+            raise OnnxImportError(
+                f"input_size must be (height, width), each between 1 and {MAX_INPUT_SIZE}, got "
+                f"{input_size}"
+            )
+    return _interpret(model, where, onnx, input_size, untrained)
+
+
+def _interpret(
+    model: Any, where: str, onnx: Any, input_size: tuple[int, int] | None, untrained: bool | None
+) -> tuple[Descriptor, dict[str, np.ndarray], list[str]]:
+    """onnx_to_weights once the model is loaded and checked: every failure the importer did not
+    foresee (numpy refusing some arithmetic, running out of memory or recursion on a crafted
+    graph) becomes an OnnxImportError naming the node being interpreted."""
+    g: _Graph | None = None
+    try:
+        g = _Graph(onnx, model, input_size)
+        g.build()
+        return _weights_of(g, model, input_size, untrained)
+    except OnnxImportError:
+        raise
+    except Exception as exc:  # MemoryError and RecursionError included
+        node = g.current if g is not None else None
+        reason = " ".join(str(exc).split())[:300]
+        reason = f"{type(exc).__name__}: {reason}" if reason else type(exc).__name__
+        what = "the graph" if node is None else _describe(node)
+        raise OnnxImportError(
+            f"{where}: cannot interpret {what}: {reason}; this is not a PyD-Net graph this "
+            "importer supports"
+        ) from None
+
+
+def _weights_of(
+    g: _Graph, model: Any, input_size: tuple[int, int] | None, untrained: bool | None
+) -> tuple[Descriptor, dict[str, np.ndarray], list[str]]:
     found = _recognise(g)
     meta = g.metadata()
     fields = dict(found.desc_fields)

@@ -685,3 +685,421 @@ def test_refuses_files_that_are_not_onnx(workdir):
     with pytest.raises(OnnxImportError, match="no such ONNX file"):
         convert_onnx(workdir / "missing.onnx", workdir / "never.bin")
     assert not (workdir / "never.bin").exists()
+
+
+# --- crafted graphs: a clear OnnxImportError, never a raw exception or a huge allocation --------
+
+
+def _crafted(
+    nodes: list[Any], initializers: Any = (), shape: Any = (1, 3, 64, 128), opset: int = 17
+) -> Any:
+    """A model of ``nodes`` reading the image "image"; its output is the last node's."""
+    graph = helper.make_graph(
+        nodes,
+        "crafted",
+        [helper.make_tensor_value_info("image", TensorProto.FLOAT, list(shape))],
+        [helper.make_tensor_value_info(nodes[-1].output[0], TensorProto.FLOAT, list("nchw"))],
+        initializer=list(initializers),
+    )
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", opset)])
+
+
+def _array(name: str, values: Any, dtype: Any = np.int64) -> Any:
+    return numpy_helper.from_array(np.asarray(values, dtype=dtype), name)
+
+
+_W = _array("w", np.zeros((16, 3, 3, 3)), np.float32)
+
+
+def _conv(**attrs: Any) -> Any:
+    return _crafted([helper.make_node("Conv", ["image", "w"], ["c"], name="conv", **attrs)], [_W])
+
+
+def _resize(scales: list[float]) -> Any:
+    node = helper.make_node("Resize", ["image", "", "s"], ["r"], name="resize", mode="linear")
+    return _crafted([node], [_array("s", scales, np.float32)])
+
+
+def _unsqueeze_of_huge() -> Any:
+    """A 1 x 3 x 640000 x 1280000 map (a Resize by 10000: legal input, absurd output) then an
+    Unsqueeze: its shape must be computed, not allocated (2.4 TB)."""
+    return _crafted(
+        [
+            helper.make_node("Resize", ["image", "", "s"], ["r"], name="resize", mode="linear"),
+            helper.make_node("Unsqueeze", ["r", "axes"], ["u"], name="unsqueeze"),
+        ],
+        [_array("s", [1, 1, 1e4, 1e4], np.float32), _array("axes", [9])],
+    )
+
+
+def _rank0() -> Any:
+    """Squeeze a 1 x 3 x 1 x 1 image to (3,), then two scalar Gathers: a rank-0 tensor."""
+    return _crafted(
+        [
+            helper.make_node("Squeeze", ["image", "sq"], ["a"], name="squeeze"),
+            helper.make_node("Gather", ["a", "i0"], ["b"], name="gather1"),
+            helper.make_node("Gather", ["b", "i0"], ["o"], name="gather2"),
+        ],
+        [_array("sq", [0, 2, 3]), _array("i0", 0)],
+        shape=(1, 3, 1, 1),
+    )
+
+
+def _pad_chain(count: int = 1500) -> Any:
+    """``count`` chained zero Pads before the first Conv (a recursion depth, before)."""
+    nodes, t = [], "image"
+    for i in range(count):
+        nodes.append(helper.make_node("Pad", [t, "p"], [f"t{i}"], name=f"pad{i}"))
+        t = f"t{i}"
+    nodes.append(helper.make_node("Relu", [t], ["o"], name="relu"))
+    return _crafted(nodes, [_array("p", np.zeros(8))])
+
+
+def _gather(axis: int, indices: Any) -> Any:
+    node = helper.make_node("Gather", ["image", "i"], ["g"], name="gather", axis=axis)
+    return _crafted([node], [_array("i", indices)])
+
+
+def _slice(starts: int, ends: int, axis: int = 1) -> Any:
+    node = helper.make_node("Slice", ["image", "b", "e", "a"], ["s"], name="slice")
+    return _crafted([node], [_array("b", [starts]), _array("e", [ends]), _array("a", [axis])])
+
+
+def _input(*dims: int) -> Any:
+    return _crafted([helper.make_node("Relu", ["image"], ["o"], name="relu")], shape=dims)
+
+
+CRAFTED: dict[str, tuple[Any, tuple[str, ...]]] = {
+    "conv-strides-0": (
+        lambda: _conv(strides=[0, 0]),
+        ("node 'conv' (Conv)", "strides [0, 0]", "positive"),
+    ),
+    "conv-strides-0-same": (
+        lambda: _conv(strides=[0, 0], auto_pad="SAME_UPPER"),
+        ("node 'conv' (Conv)", "strides [0, 0]"),
+    ),
+    "conv-one-stride": (lambda: _conv(strides=[2]), ("node 'conv' (Conv)", "strides [2]", "2")),
+    "conv-strides-negative": (lambda: _conv(strides=[-1, 2]), ("node 'conv' (Conv)", "strides")),
+    "conv-dilations-0": (lambda: _conv(dilations=[0, 0]), ("node 'conv' (Conv)", "dilations")),
+    "conv-kernel-0": (lambda: _conv(kernel_shape=[0, 0]), ("node 'conv' (Conv)", "kernel_shape")),
+    "conv-pads-3": (lambda: _conv(pads=[1, 1, 1]), ("node 'conv' (Conv)", "pads [1, 1, 1]")),
+    "conv-pads-negative": (lambda: _conv(pads=[-1, 0, 0, 0]), ("node 'conv' (Conv)", "pads")),
+    "conv-transpose-strides-0": (
+        lambda: _crafted(
+            [helper.make_node("ConvTranspose", ["image", "wt"], ["c"], name="up", strides=[0, 0])],
+            [_array("wt", np.zeros((3, 2, 2, 2)), np.float32)],
+        ),
+        ("node 'up' (ConvTranspose)", "strides [0, 0]"),
+    ),
+    "concat-axis-7": (
+        lambda: _crafted(
+            [helper.make_node("Concat", ["image", "image"], ["c"], name="cat", axis=7)]
+        ),
+        ("node 'cat' (Concat)", "axis 7 is out of range for a tensor of rank 4"),
+    ),
+    "gather-axis-5": (
+        lambda: _gather(5, [0]),
+        ("node 'gather' (Gather)", "axis 5 is out of range"),
+    ),
+    "gather-index-5": (lambda: _gather(1, [5]), ("node 'gather' (Gather)", "out of range", "3")),
+    "slice-axis-4": (lambda: _slice(0, 1, axis=4), ("node 'slice' (Slice)", "axis 4")),
+    "slice-no-channels": (lambda: _slice(5, 9), ("node 'slice' (Slice)", "empty")),
+    "resize-inf": (lambda: _resize([1, 1, math.inf, math.inf]), ("node 'resize' (Resize)", "inf")),
+    "resize-nan": (lambda: _resize([1, 1, math.nan, 1]), ("node 'resize' (Resize)", "nan")),
+    "resize-negative": (lambda: _resize([1, 1, -2, 2]), ("node 'resize' (Resize)", "positive")),
+    "resize-1e30": (lambda: _resize([1, 1, 1e30, 1e30]), ("node 'resize' (Resize)", "too large")),
+    "unsqueeze-of-huge": (
+        _unsqueeze_of_huge,
+        ("node 'unsqueeze' (Unsqueeze)", "axis 9 is out of range for a tensor of rank 5"),
+    ),
+    "rank-0": (_rank0, ("node 'gather1' (Gather)", "scalar")),
+    "pad-chain": (_pad_chain, ("node 'pad0' (Pad)", "expected a 3x3 stride-2 Conv")),
+    "input-negative": (lambda: _input(1, 3, -5, 7), ("'image'", "dimension 2 is -5")),
+    "input-zero": (lambda: _input(1, 3, 64, 0), ("'image'", "dimension 3 is 0")),
+    "input-2**20": (lambda: _input(1, 3, 2**20, 2**20), ("'image'", "dimension 2 is 1048576")),
+    "input-batch-2**31": (lambda: _input(2**31, 3, 64, 64), ("'image'", "dimension 0")),
+}
+
+
+@pytest.mark.parametrize("case", list(CRAFTED))
+def test_refuses_crafted_graphs(case):
+    """Each crafted graph that crashed the importer (ZeroDivisionError, IndexError, OverflowError,
+    MemoryError, RecursionError, numpy's errors) gets an OnnxImportError naming the node, without
+    the catch-all's "cannot interpret": the cause itself is checked."""
+    build, fragments = CRAFTED[case]
+    message = _refused(build(), *fragments)
+    assert "cannot interpret" not in message
+
+
+def _huge_constant(op: str) -> tuple[Any, list[Any]]:
+    """A node ``op`` (named "big") that would compute a constant of 2**32 or more elements."""
+    if op == "ConstantOfShape":
+        value = numpy_helper.from_array(np.ones(1, np.float32))
+        node = helper.make_node("ConstantOfShape", ["shape"], ["big"], name="big", value=value)
+        return node, [_array("shape", [16, 3, 3, 2**30])]
+    if op == "Expand":
+        node = helper.make_node("Expand", ["one", "shape"], ["big"], name="big")
+        return node, [_array("one", [1.0], np.float32), _array("shape", [16, 3, 3, 2**30])]
+    if op == "Range":
+        node = helper.make_node("Range", ["start", "limit", "delta"], ["big"], name="big")
+        return node, [_array("start", 0), _array("limit", 2**40), _array("delta", 1)]
+    if op == "Add":  # broadcasting two modest constants
+        node = helper.make_node("Add", ["column", "row"], ["big"], name="big")
+        column, row = np.zeros((2**17, 1), np.float32), np.zeros((1, 2**17), np.float32)
+        return node, [_array("column", column, np.float32), _array("row", row, np.float32)]
+    raise AssertionError(op)
+
+
+@pytest.mark.parametrize("op", ["ConstantOfShape", "Expand", "Range", "Add"])
+def test_huge_constants_are_not_folded(op):
+    """A constant of billions of elements in the shape arithmetic is not allocated: the graph is
+    refused when it needs the value, with the reason, and imports as far as it can otherwise."""
+    import tracemalloc
+
+    node, initializers = _huge_constant(op)
+    conv = helper.make_node("Conv", ["image", "big"], ["c"], name="conv", strides=[2, 2])
+    used = _crafted([node, conv], initializers)
+    unused = _crafted([node, helper.make_node("Relu", ["image"], ["o"], name="relu")], initializers)
+    tracemalloc.start()
+    try:
+        _refused(used, "node 'conv' (Conv)", "weight", "node 'big'", "more than the 1000000")
+        _refused(unused, "node 'relu' (Relu)", "expected a 3x3 stride-2 Conv")
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 32 * 2**20, f"{peak / 2**20:.0f} MiB allocated"
+
+
+def test_constant_folding_has_a_total_budget():
+    """Thousands of folds of a million elements each stop at the graph's budget (memory and
+    time), and the graph is refused cleanly."""
+    value = numpy_helper.from_array(np.ones(1, np.float32))
+    nodes = [helper.make_node("ConstantOfShape", ["n"], ["z0"], value=value)]
+    for i in range(2000):
+        nodes.append(helper.make_node("Add", [f"z{i}", f"z{i}"], [f"z{i + 1}"], name=f"add{i}"))
+    nodes.append(helper.make_node("Conv", ["image", "z2000"], ["c"], name="conv", strides=[2, 2]))
+    message = _refused(_crafted(nodes, [_array("n", [10**6])]), "node 'conv' (Conv)", "weight")
+    assert "constant folding exceeds" in message
+
+
+@pytest.mark.parametrize("error", [ZeroDivisionError, IndexError, MemoryError, RecursionError])
+def test_unforeseen_failures_name_the_node(error, monkeypatch, workdir):
+    """The catch-all: a failure the importer did not foresee becomes an OnnxImportError that names
+    the file and the node being interpreted."""
+    from pydnet_engine import onnx_io
+
+    def fail(*args: Any) -> Any:
+        raise error("simulated")
+
+    monkeypatch.setattr(onnx_io, "_conv_output_shape", fail)
+    path = workdir / "unforeseen.onnx"
+    onnx.save(_exported(), str(path))
+    with pytest.raises(OnnxImportError) as info:
+        onnx_to_weights(path)
+    message = str(info.value)
+    assert message.startswith(f"{path}: cannot interpret node 'pyramid.conv1a' (Conv): ")
+    assert f"{error.__name__}: simulated" in message
+    assert message.endswith("this is not a PyD-Net graph this importer supports")
+    # The same during recognition (after the graph is built).
+    monkeypatch.undo()
+    monkeypatch.setattr(onnx_io, "_check_float", fail)
+    with pytest.raises(OnnxImportError, match=r"cannot interpret node 'pyramid.conv1a' \(Conv\)"):
+        onnx_to_weights(_exported())
+
+
+def test_convert_cli_exits_2_on_a_crafted_graph(workdir):
+    """tools/convert.py: a crafted graph is a bad model (exit 2, one line), not a traceback."""
+    path = workdir / "stride0.onnx"
+    onnx.save(_conv(strides=[0, 0]), str(path))
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "tools" / "convert.py"), str(path), str(workdir / "s0.bin")],
+        capture_output=True,
+        text=True,
+    )
+    assert result.returncode == 2, result.stderr
+    assert "Traceback" not in result.stderr
+    assert "node 'conv' (Conv)" in result.stderr and "strides [0, 0]" in result.stderr
+
+
+def test_refuses_oversized_files_and_sizes(monkeypatch, workdir):
+    from pydnet_engine import onnx_io
+
+    path = workdir / "oversized.onnx"
+    onnx.save(_exported(), str(path))
+    monkeypatch.setattr(onnx_io, "_MAX_ONNX_FILE", 1000)  # 2 GiB; not written in a test
+    with pytest.raises(OnnxImportError, match="more than an ONNX file can hold"):
+        onnx_to_weights(path)
+    monkeypatch.undo()
+    # External data is sized before it is read; a model that stores its weights so converts.
+    external = workdir / "external"
+    external.mkdir(exist_ok=True)
+    onnx.save(_exported(), str(external / "ok.onnx"), save_as_external_data=True,
+              location="ok.data", size_threshold=0)  # fmt: skip
+    assert onnx_to_weights(external / "ok.onnx")[0] == CASES["tf_same"]
+    model = _conv(strides=[2, 2])
+    tensor = model.graph.initializer[0]
+    tensor.ClearField("raw_data")
+    tensor.data_location = TensorProto.EXTERNAL
+    for key, value in (("location", "w.bin"), ("length", str(2**40))):
+        entry = tensor.external_data.add()
+        entry.key, entry.value = key, value
+    (workdir / "w.bin").write_bytes(bytes(16 * 27 * 4))
+    onnx.save(model, str(workdir / "external.onnx"))
+    with pytest.raises(OnnxImportError, match="GiB of external data"):
+        onnx_to_weights(workdir / "external.onnx")
+    # Nominal sizes outside the format's range.
+    for size in ((0, 256), (128, 10**9)):
+        with pytest.raises(OnnxImportError, match="input_size must be"):
+            onnx_to_weights(_exported(), input_size=size)
+    model = _exported()
+    helper.set_model_props(model, {"pydnet.input_size": "0x0"})
+    with pytest.raises(OnnxImportError, match=r"pydnet\.input_size"):
+        onnx_to_weights(model)
+
+
+# --- randomized robustness ---------------------------------------------------------------------
+
+_SMALL = Descriptor(
+    num_levels=2,
+    encoder_channels=(4, 8),
+    decoder_channels=(8, 4, 4, 2),
+    upsampler_channels=2,
+    padding="tf_same",
+    resize="tf_legacy",
+    input_height=32,
+    input_width=64,
+)
+_MUTANT_OPS = (
+    "Conv", "ConvTranspose", "LeakyRelu", "Concat", "Pad", "Slice", "Gather", "Split", "Squeeze",
+    "Unsqueeze", "Sigmoid", "Relu", "Mul", "Resize", "Identity", "Shape", "Cast", "Reshape",
+    "ConstantOfShape", "Expand", "Range", "Add", "Div", "Constant",
+)  # fmt: skip
+_MUTANT_INTS = (0, -1, 1, 2, 7, 2**31, 2**40, 2**62, -(2**62))
+
+
+@pytest.fixture(scope="module")
+def small_exports(workdir: Path) -> list[bytes]:
+    """A 2-level tf_same network at 32 x 64, serialized: written by weights_to_onnx, and by
+    torch.onnx.export of the reference (with its Shape arithmetic for the 'SAME' pads)."""
+    tensors = random_state(_SMALL, seed=1)
+    models = [weights_to_onnx(_SMALL, tensors)]
+    try:
+        import torch
+
+        from pydnet_engine import torch_reference as ref
+    except ImportError:
+        torch = None
+    if torch is not None:
+        net = ref.PyDNet.from_descriptor(_SMALL)
+        net.load_state_dict({k: torch.from_numpy(v) for k, v in tensors.items()})
+
+        class Level1(torch.nn.Module):
+            def __init__(self) -> None:
+                super().__init__()
+                self.net = net
+
+            def forward(self, x: Any) -> Any:
+                return ref.resize_bilinear(self.net(x, 1), (32, 64), _SMALL.resize)
+
+        path = workdir / "small-torch.onnx"
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            torch.onnx.export(Level1().eval(), (torch.zeros(1, 3, 32, 64),), str(path),
+                              opset_version=17, dynamo=False)  # fmt: skip
+        models.append(onnx.load(str(path)))
+    for model in models:
+        assert onnx_to_weights(model)[0] == _SMALL
+    return [m.SerializeToString() for m in models]
+
+
+def _mutate(model: Any, rng: Any) -> str:
+    """One random change of the kinds a crafted or damaged file has; what it did."""
+    graph = model.graph
+    kind = rng.randrange(6)
+    if kind == 0:  # an integer attribute (or one entry of a list) to 0, -1, huge, ...
+        nodes = [
+            n for n in graph.node if any(a.type in (2, 7) and (a.i or a.ints) for a in n.attribute)
+        ]
+        node = rng.choice(nodes)
+        attr = rng.choice([a for a in node.attribute if a.type in (2, 7) and (a.i or a.ints)])
+        if attr.type == 2:
+            attr.i = rng.choice(_MUTANT_INTS)
+        elif rng.random() < 0.2:
+            del attr.ints[-1]
+        else:
+            attr.ints[rng.randrange(len(attr.ints))] = rng.choice(_MUTANT_INTS)
+        return f"{_describe_node(node)}: attribute {attr.name}"
+    if kind == 1:  # drop an input
+        node = rng.choice([n for n in graph.node if n.input])
+        index = rng.randrange(len(node.input))
+        if rng.random() < 0.5:
+            del node.input[index]
+        else:
+            node.input[index] = ""
+        return f"{_describe_node(node)}: input {index} dropped"
+    if kind == 2:  # another operator
+        node = rng.choice(list(graph.node))
+        old, node.op_type = node.op_type, rng.choice(_MUTANT_OPS)
+        return f"{_describe_node(node)}: was {old}"
+    if kind == 3:  # an initializer's dims (its data no longer fits) or an integer value
+        tensor = rng.choice(list(graph.initializer))
+        if tensor.data_type == TensorProto.INT64 and rng.random() < 0.5:
+            array = numpy_helper.to_array(tensor).copy()
+            if array.size:
+                array.reshape(-1)[rng.randrange(array.size)] = rng.choice(_MUTANT_INTS)
+            tensor.CopyFrom(numpy_helper.from_array(array, tensor.name))
+            return f"initializer {tensor.name}: a value"
+        dims = rng.choice([[], [0], [2**20, 2**20], [1], [*tensor.dims[::-1]], [*tensor.dims, 1]])
+        del tensor.dims[:]
+        tensor.dims.extend(dims)
+        return f"initializer {tensor.name}: dims {dims}"
+    if kind == 4:  # a Constant's value
+        nodes = [
+            n for n in graph.node if n.op_type == "Constant" and n.attribute[0].name == "value"
+        ]
+        if not nodes:
+            return "no Constant"
+        node = rng.choice(nodes)
+        array = numpy_helper.to_array(node.attribute[0].t).copy()
+        if array.size and array.dtype.kind in "iu":
+            array.reshape(-1)[rng.randrange(array.size)] = rng.choice(_MUTANT_INTS[:6])
+        node.attribute[0].t.CopyFrom(numpy_helper.from_array(array))
+        return f"{_describe_node(node)}: value"
+    dim = graph.input[0].type.tensor_type.shape.dim[rng.randrange(4)]
+    value = rng.choice([*_MUTANT_INTS, None])
+    if value is None:
+        dim.dim_param = "n"
+    else:
+        dim.dim_value = value
+    return f"input dimension {value}"
+
+
+def _describe_node(node: Any) -> str:
+    return f"{node.op_type} {node.name or node.output[0]!r}"
+
+
+@pytest.mark.parametrize("checker", [True, False], ids=["checked", "unchecked"])
+def test_random_mutations_give_onnx_import_errors(checker, small_exports, monkeypatch):
+    """200 seeded random mutations of small valid exports: each one imports or is refused with
+    an OnnxImportError, never another exception. Unchecked: onnx.checker is bypassed, so that
+    the importer's own checks meet what the checker would have refused (wrong input counts,
+    attributes of the wrong type...)."""
+    import random
+
+    if not checker:
+        monkeypatch.setattr(onnx.checker, "check_model", lambda *args, **kwargs: None)
+    rng = random.Random(20240517)
+    outcomes = {"imported": 0, "refused": 0}
+    for trial in range(200):
+        model = onnx.ModelProto.FromString(small_exports[trial % len(small_exports)])
+        changes = [_mutate(model, rng) for _ in range(rng.choice((1, 1, 2, 3)))]
+        try:
+            onnx_to_weights(model)
+            outcomes["imported"] += 1
+        except OnnxImportError as exc:
+            outcomes["refused"] += 1
+            # The catch-all works, but every cause these mutations reach is checked at its source.
+            assert "cannot interpret" not in str(exc), (trial, changes, str(exc))
+        except Exception as exc:  # pragma: no cover - the failure being tested for
+            pytest.fail(f"trial {trial}, {changes}: {type(exc).__name__}: {exc}")
+    assert outcomes["refused"] > 100, outcomes
