@@ -53,11 +53,14 @@ def _read_image(path: str | None, sample: bool) -> tuple[np.ndarray, str]:
 
 
 def parse_size(text: str) -> tuple[int, int]:
-    """An HxW argument (e.g. 256x512), for argparse: the CLI's and the tools'."""
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"size must be HxW, e.g. 256x512, got {text!r}") from None
+    """An HxW argument (e.g. 256x512), for argparse: the CLI's and the tools'. Both positive;
+    the multiple of 2**num_levels is the model's to check."""
+    parts = text.lower().split("x")
+    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
+        raise argparse.ArgumentTypeError(f"expected HEIGHTxWIDTH, e.g. 256x512, got {text!r}")
+    h, w = (int(p) for p in parts)
+    if h <= 0 or w <= 0:
+        raise argparse.ArgumentTypeError(f"height and width must be positive, got {text!r}")
     return h, w
 
 

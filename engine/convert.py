@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import os
 import re
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -176,6 +176,20 @@ class ConversionSummary:
     file_size: int
     notes: tuple[str, ...] = ()  # what was recognised or skipped, one line each
 
+    @classmethod
+    def written(
+        cls, output: str | os.PathLike[str], desc: Descriptor, notes: Sequence[str] = ()
+    ) -> ConversionSummary:
+        """The summary of a weights.bin file just written at ``output``."""
+        return cls(
+            output=Path(output),
+            descriptor=desc,
+            tensor_count=len(expected_shapes(desc)),
+            parameter_count=parameter_count(desc),
+            file_size=os.path.getsize(output),
+            notes=tuple(notes),
+        )
+
 
 def descriptor_for_state_dict(
     obj: object,
@@ -247,14 +261,7 @@ def convert_checkpoint(
         raise TypeError("pass either desc or conventions, not both")
     tensors = state_dict_to_tensors(obj, desc)
     write_weights(output, tensors, desc)
-    return ConversionSummary(
-        output=Path(output),
-        descriptor=desc,
-        tensor_count=len(tensors),
-        parameter_count=parameter_count(desc),
-        file_size=os.path.getsize(output),
-        notes=(f"PyTorch checkpoint {checkpoint}",),
-    )
+    return ConversionSummary.written(output, desc, [f"PyTorch checkpoint {checkpoint}"])
 
 
 # ------------------------------------------------------------------------------------------------
@@ -485,11 +492,4 @@ def convert_tf_checkpoint(
         checkpoint, head=head, input_size=input_size, untrained=untrained
     )
     write_weights(output, tensors, desc)
-    return ConversionSummary(
-        output=Path(output),
-        descriptor=desc,
-        tensor_count=len(tensors),
-        parameter_count=parameter_count(desc),
-        file_size=os.path.getsize(output),
-        notes=tuple(notes),
-    )
+    return ConversionSummary.written(output, desc, notes)

@@ -19,10 +19,8 @@ The ``onnx`` package is imported only inside the functions that need it: importi
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
-import tempfile
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,8 +34,8 @@ from .weights import (
     Descriptor,
     _f32_to_float,
     check_tensors,
-    parameter_count,
     read_weights,
+    write_atomically,
     write_weights,
 )
 
@@ -1792,18 +1790,7 @@ def convert_onnx(
     ``onnx_to_weights`` for what is accepted."""
     desc, tensors, notes = onnx_to_weights(path, input_size=input_size, untrained=untrained)
     write_weights(output, tensors, desc)
-    extra: dict[str, Any] = {}
-    # ConversionSummary gained a notes field with the TensorFlow importer; fill it when present.
-    if "notes" in {f.name for f in dataclasses.fields(ConversionSummary)}:
-        extra["notes"] = (f"ONNX model {path}", *notes)
-    return ConversionSummary(
-        output=Path(output),
-        descriptor=desc,
-        tensor_count=len(tensors),
-        parameter_count=parameter_count(desc),
-        file_size=os.path.getsize(output),
-        **extra,
-    )
+    return ConversionSummary.written(output, desc, [f"ONNX model {path}", *notes])
 
 
 # --- export --------------------------------------------------------------------------------------
@@ -2024,25 +2011,7 @@ def _package_version() -> str:
 def write_onnx(model: onnx.ModelProto, path: str | os.PathLike[str]) -> int:
     """Writes ``model`` to ``path`` atomically (a complete file or none); returns its size."""
     data = model.SerializeToString()
-    target = Path(path)
-    directory = target.parent if str(target.parent) else Path(".")
-    if not directory.is_dir():
-        raise FileNotFoundError(
-            f"cannot write {target}: the directory {directory} does not exist; create it first"
-        )
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=directory)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, target)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    write_atomically(path, data)
     return len(data)
 
 

@@ -34,6 +34,7 @@ __all__ = [
     "parameter_count",
     "random_state",
     "read_weights",
+    "write_atomically",
     "write_weights",
 ]
 
@@ -370,7 +371,13 @@ def write_weights(
     path: str | os.PathLike[str], tensors: Mapping[str, object], desc: Descriptor
 ) -> None:
     """Writes a weights.bin file atomically: a complete file or none at all appears at ``path``."""
-    data = encode_weights(tensors, desc)
+    write_atomically(path, encode_weights(tensors, desc))
+
+
+def write_atomically(path: str | os.PathLike[str], data: bytes) -> None:
+    """Writes ``data`` to ``path`` through a temporary file in the same directory and a rename,
+    so that a complete file or none at all appears there (an interrupted convert leaves no
+    half-written model behind)."""
     target = Path(path)
     directory = target.parent if str(target.parent) else Path(".")
     if not directory.is_dir():

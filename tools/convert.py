@@ -18,10 +18,10 @@ for a bad argument or a model that cannot be converted, 1 if the output cannot b
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
+from pydnet_engine.cli import parse_size
 from pydnet_engine.convert import (
     CheckpointError,
     ConversionSummary,
@@ -30,17 +30,7 @@ from pydnet_engine.convert import (
     state_dict_to_tensors,
     tf_checkpoint_to_tensors,
 )
-from pydnet_engine.weights import Descriptor, parameter_count, write_weights
-
-
-def _input_size(text: str) -> tuple[int, int]:
-    parts = text.lower().split("x")
-    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
-        raise argparse.ArgumentTypeError(f"expected HEIGHTxWIDTH, e.g. 256x512, got {text!r}")
-    height, width = (int(p) for p in parts)
-    if height <= 0 or width <= 0:
-        raise argparse.ArgumentTypeError(f"height and width must be positive, got {text!r}")
-    return height, width  # the multiple of 2**num_levels is checked with the descriptor
+from pydnet_engine.weights import Descriptor, write_weights
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -81,7 +71,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--input-size",
-        type=_input_size,
+        type=parse_size,
         default=None,
         metavar="HxW",
         help="the nominal input size the model was trained at, multiples of 2**levels "
@@ -162,14 +152,7 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as exc:
         print(f"convert.py: error: cannot write the output: {exc}", file=sys.stderr)
         return 1
-    summary = ConversionSummary(
-        output=Path(args.output),
-        descriptor=desc,
-        tensor_count=len(tensors),
-        parameter_count=parameter_count(desc),
-        file_size=os.path.getsize(args.output),
-        notes=tuple(notes),
-    )
+    summary = ConversionSummary.written(args.output, desc, notes)
 
     d = summary.descriptor
     print(f"wrote {summary.output} ({summary.file_size} bytes)")

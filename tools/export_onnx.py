@@ -18,17 +18,8 @@ import argparse
 import sys
 from typing import Any
 
+from pydnet_engine.cli import parse_size
 from pydnet_engine.weights import WeightsFormatError, read_weights
-
-
-def _size(text: str) -> tuple[int, int]:
-    parts = text.lower().split("x")
-    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
-        raise argparse.ArgumentTypeError(f"expected HEIGHTxWIDTH, e.g. 256x512, got {text!r}")
-    height, width = (int(p) for p in parts)
-    if height <= 0 or width <= 0:
-        raise argparse.ArgumentTypeError(f"height and width must be positive, got {text!r}")
-    return height, width
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -48,7 +39,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--size",
-        type=_size,
+        type=parse_size,
         default=None,
         metavar="HxW",
         help="the static input size, multiples of 2**num_levels (default: the model's nominal "
