@@ -374,35 +374,32 @@ def test_truncated_index_refused(tf_root: str, tmp_path: Path, cut: int) -> None
     _refused(prefix, r"model\.index: ")
 
 
-def test_missing_variable_refused(tf_root: str, tmp_path: Path) -> None:
+def _save_variant(path: Path, drop: str | None = None, extra: str | None = None) -> Path:
+    """The authors' IROS18 graph saved by TensorFlow without the variable ``drop`` and/or with
+    one more variable ``extra``."""
+    tf = _tf()
+    graph = tf.Graph()
+    with graph.as_default():
+        v1 = tf.compat.v1
+        _authors_graph(tf, v1.placeholder(tf.float32, [1, 64, 128, 3]), IROS18)
+        if extra is not None:
+            v1.get_variable(extra, [3, 3, 8, 8])
+        keep = [v for v in v1.global_variables() if drop is None or drop not in v.name]
+        with v1.Session(graph=graph) as sess:
+            sess.run(v1.global_variables_initializer())
+            saver = v1.train.Saver(var_list=keep)
+            return Path(saver.save(sess, str(path), write_meta_graph=False))
+
+
+def test_missing_variable_refused(tmp_path: Path) -> None:
     """A checkpoint TensorFlow wrote without one variable: named in the message."""
-    tf = _tf()
-    graph = tf.Graph()
-    with graph.as_default():
-        v1 = tf.compat.v1
-        x = v1.placeholder(tf.float32, [1, 64, 128, 3])
-        _authors_graph(tf, x, IROS18)
-        keep = [v for v in v1.global_variables() if "L1/estimator/disp-6/biases" not in v.name]
-        with v1.Session(graph=graph) as sess:
-            sess.run(v1.global_variables_initializer())
-            prefix = v1.train.Saver(var_list=keep).save(
-                sess, str(tmp_path / "partial"), write_meta_graph=False
-            )
-    _refused(Path(prefix), r"missing variables \(1\): model/L1/estimator/disp-6/biases")
+    prefix = _save_variant(tmp_path / "partial", drop="L1/estimator/disp-6/biases")
+    _refused(prefix, r"missing variables \(1\): model/L1/estimator/disp-6/biases")
 
 
-def test_unexpected_variable_refused(tf_root: str, tmp_path: Path) -> None:
-    tf = _tf()
-    graph = tf.Graph()
-    with graph.as_default():
-        v1 = tf.compat.v1
-        x = v1.placeholder(tf.float32, [1, 64, 128, 3])
-        _authors_graph(tf, x, IROS18)
-        v1.get_variable("model/L1/refiner/weights", [3, 3, 8, 8])
-        with v1.Session(graph=graph) as sess:
-            sess.run(v1.global_variables_initializer())
-            prefix = v1.train.Saver().save(sess, str(tmp_path / "extra"), write_meta_graph=False)
-    _refused(Path(prefix), r"unexpected variables \(1\): model/L1/refiner/weights")
+def test_unexpected_variable_refused(tmp_path: Path) -> None:
+    prefix = _save_variant(tmp_path / "extra", extra="model/L1/refiner/weights")
+    _refused(prefix, r"unexpected variables \(1\): model/L1/refiner/weights")
 
 
 def test_not_a_checkpoint_refused(tmp_path: Path) -> None:
