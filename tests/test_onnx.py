@@ -520,6 +520,24 @@ def test_export_cli(weights, workdir):
     assert_close(engine("tf_same").run_network(x, 1, out_size=want.shape), want, "CLI export")
 
 
+@pytest.mark.parametrize("case", ["tf_same", "relu4"])
+def test_check_onnx_tool(case, weights):
+    """tools/check_onnx.py: both routes (export_onnx and torch.onnx.export) within 1e-5 of the
+    engine, and both graphs convert back to the same weights."""
+    pytest.importorskip("torch")
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "tools" / "check_onnx.py"), str(weights(case)), "--size",
+         f"{HEIGHT}x{WIDTH}"],
+        capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stdout + result.stderr
+    lines = result.stdout.splitlines()
+    assert len(lines) == 2 and all("re-imported weights identical" in line for line in lines)
+    for line in lines:
+        err = float(re.search(r"ONNX Runtime\| (\S+) at", line).group(1))
+        assert err <= TOLERANCE, line
+
+
 def test_export_cli_bad_weights(workdir):
     bad = workdir / "not-weights.bin"
     bad.write_bytes(b"this is not a weights file" * 10)
