@@ -12,6 +12,16 @@ from pydnet_engine.weights import Descriptor, encode_weights, random_state
 # The two conventions a checkpoint comes with: trained in PyTorch, or converted from TensorFlow.
 CONVENTIONS = [("torch", "half_pixel"), ("tf_same", "tf_legacy")]
 
+# PyDNet2 (T-ITS) as the authors' checkpoint has it: 4 levels, TensorFlow conventions, relu head.
+PYDNET2 = Descriptor(
+    num_levels=4,
+    encoder_channels=(16, 32, 64, 96),
+    padding="tf_same",
+    resize="tf_legacy",
+    output_scale=1.0,
+    head="relu",
+)
+
 
 @functools.cache
 def model_bytes(padding: str = "torch", resize: str = "half_pixel", seed: int = 7) -> bytes:

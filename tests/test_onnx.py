@@ -8,6 +8,7 @@ photograph at 128 x 256 (resized by the engine's own pre-processing).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import re
@@ -21,7 +22,7 @@ import numpy as np
 import pytest
 
 import pydnet_engine
-from conftest import photograph
+from conftest import PYDNET2, photograph
 from pydnet_engine.weights import (
     Descriptor,
     encode_weights,
@@ -63,16 +64,7 @@ CASES: dict[str, Descriptor] = {
     "tf_same": Descriptor(
         padding="tf_same", resize="tf_legacy", input_height=HEIGHT, input_width=WIDTH
     ),
-    "relu4": Descriptor(
-        num_levels=4,
-        encoder_channels=(16, 32, 64, 96),
-        padding="tf_same",
-        resize="tf_legacy",
-        output_scale=1.0,
-        head="relu",
-        input_height=HEIGHT,
-        input_width=WIDTH,
-    ),
+    "relu4": dataclasses.replace(PYDNET2, input_height=HEIGHT, input_width=WIDTH),
 }
 
 

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 import pydnet_engine
-from conftest import photograph
+from conftest import PYDNET2, photograph
 from pydnet_engine.convert import (
     CheckpointError,
     convert_tf_checkpoint,
@@ -36,14 +36,6 @@ FIXTURES = ROOT.parent / "shared" / "fixtures"
 TOLERANCE = 1e-5  # the bound on |engine - TensorFlow|, full-size disparities
 
 IROS18 = Descriptor(padding="tf_same", resize="tf_legacy")
-PYDNET2 = Descriptor(
-    num_levels=4,
-    encoder_channels=(16, 32, 64, 96),
-    padding="tf_same",
-    resize="tf_legacy",
-    output_scale=1.0,
-    head="relu",
-)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -370,7 +362,7 @@ def test_truncated_index_refused(tf_root: str, tmp_path: Path, cut: int) -> None
     prefix = _copy(tf_root, tmp_path)
     index = Path(f"{prefix}.index")
     data = index.read_bytes()
-    index.write_bytes(data[:cut] if cut >= 0 else data[:cut] + b"")
+    index.write_bytes(data[:cut])
     _refused(prefix, r"model\.index: ")
 
 

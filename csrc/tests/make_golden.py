@@ -22,6 +22,7 @@ out height x out width float32 (the disparity, row-major).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import struct
 import zlib
@@ -37,46 +38,26 @@ HERE = Path(__file__).resolve().parent
 MASK64 = (1 << 64) - 1
 
 # As known_archs in weights_gen.c.
+_SMALL = Descriptor(
+    num_levels=4,
+    encoder_channels=(8, 13, 24, 35),
+    decoder_channels=(24, 17, 12, 8),
+    upsampler_channels=5,
+    padding="torch",
+    resize="half_pixel",
+    leaky_alpha=0.2,
+    output_scale=0.3,
+    input_height=64,
+    input_width=128,
+    untrained=True,
+)
 ARCHS = {
-    "small": Descriptor(
-        num_levels=4,
-        encoder_channels=(8, 13, 24, 35),
-        decoder_channels=(24, 17, 12, 8),
-        upsampler_channels=5,
-        padding="torch",
-        resize="half_pixel",
-        leaky_alpha=0.2,
-        output_scale=0.3,
-        input_height=64,
-        input_width=128,
-        untrained=True,
+    "small": _SMALL,
+    "small_tf": dataclasses.replace(
+        _SMALL, padding="tf_same", resize="tf_legacy", leaky_alpha=0.1, output_scale=0.25
     ),
-    "small_tf": Descriptor(
-        num_levels=4,
-        encoder_channels=(8, 13, 24, 35),
-        decoder_channels=(24, 17, 12, 8),
-        upsampler_channels=5,
-        padding="tf_same",
-        resize="tf_legacy",
-        leaky_alpha=0.1,
-        output_scale=0.25,
-        input_height=64,
-        input_width=128,
-        untrained=True,
-    ),
-    "small_relu": Descriptor(
-        num_levels=4,
-        encoder_channels=(8, 13, 24, 35),
-        decoder_channels=(24, 17, 12, 8),
-        upsampler_channels=5,
-        padding="tf_same",
-        resize="tf_legacy",
-        leaky_alpha=0.2,
-        output_scale=1.0,
-        input_height=64,
-        input_width=128,
-        untrained=True,
-        head="relu",
+    "small_relu": dataclasses.replace(
+        _SMALL, padding="tf_same", resize="tf_legacy", output_scale=1.0, head="relu"
     ),
 }
 
