@@ -6,6 +6,9 @@
 #define VL 16
 #define VLOAD(p) _mm512_loadu_ps(p)
 #define VSTORE(p, v) _mm512_storeu_ps(p, v)
+#define VLANES(n) ((__mmask16)((1u << (n)) - 1u)) /* the lanes below n (n < 16) */
+#define VLOAD_N(p, n) _mm512_maskz_loadu_ps(VLANES(n), p)
+#define VSTORE_N(p, v, n) _mm512_mask_storeu_ps(p, VLANES(n), v)
 #define VZERO() _mm512_setzero_ps()
 #define VADD(a, b) _mm512_add_ps(a, b)
 #define VSUB(a, b) _mm512_sub_ps(a, b)

@@ -78,11 +78,15 @@ static inline void at6_1d(const VEC m[8], VEC y[6]) {
     y[5] = VADD(VFMAS(VFMAS(a2, b2, 32.0f), c2, 0.03125f), m[7]);
 }
 
-/* VL floats from p, the first n of them (the rest zero). */
+/* VL floats from p, the first n of them (the rest zero); an ISA with masked moves defines
+ * VLOAD_N and VSTORE_N, which touch only those n floats, instead of going through a copy. */
 static inline VEC load_n(const float *p, size_t n) {
     if (n == VL) {
         return VLOAD(p);
     }
+#ifdef VLOAD_N
+    return VLOAD_N(p, n);
+#endif
     float tmp[VL] = {0};
     memcpy(tmp, p, n * sizeof(float));
     return VLOAD(tmp);
@@ -93,6 +97,10 @@ static inline void store_n(float *p, VEC v, size_t n) {
         VSTORE(p, v);
         return;
     }
+#ifdef VSTORE_N
+    VSTORE_N(p, v, n);
+    return;
+#endif
     float tmp[VL];
     VSTORE(tmp, v);
     memcpy(p, tmp, n * sizeof(float));
