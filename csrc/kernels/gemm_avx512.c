@@ -14,6 +14,10 @@ static inline __mmask16 lanes(size_t n) {
     return n >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << n) - 1u);
 }
 
+/* Packed weights (B) are read once per call from L2, and the hardware prefetcher alone left the
+ * Winograd GEMMs stalled on them: each step fetches the lines 512 bytes ahead (measured against
+ * 256, 768, 1024 and 2048 bytes on the decoder's layers). */
+#define PREFETCH_FLOATS 128
 #define ROWS14(X) X(0) X(1) X(2) X(3) X(4) X(5) X(6) X(7) X(8) X(9) X(10) X(11) X(12) X(13)
 
 void pyd_f32_gemm_ukernel_14x32__avx512(size_t mr, size_t nr, size_t k, const float *a,
@@ -27,6 +31,8 @@ void pyd_f32_gemm_ukernel_14x32__avx512(size_t mr, size_t nr, size_t k, const fl
 #undef DECLARE
     for (size_t p = 0; p < k; p++) {
         const __m512 b0 = _mm512_load_ps(b), b1 = _mm512_load_ps(b + 16);
+        _mm_prefetch((const char *)(b + PREFETCH_FLOATS), _MM_HINT_T0);
+        _mm_prefetch((const char *)(b + PREFETCH_FLOATS + 16), _MM_HINT_T0);
         b += 32;
 #define STEP(i)                                                                                   \
     {                                                                                             \
@@ -66,6 +72,7 @@ void pyd_f32_gemm_ukernel_28x16__avx512(size_t mr, size_t nr, size_t k, const fl
 #undef DECLARE
     for (size_t p = 0; p < k; p++) {
         const __m512 b0 = _mm512_load_ps(b);
+        _mm_prefetch((const char *)(b + PREFETCH_FLOATS), _MM_HINT_T0);
         b += 16;
         const float *ap = a + p;
 #define STEP(i) c##i = _mm512_fmadd_ps(_mm512_set1_ps(ap[(i) * lda]), b0, c##i);
