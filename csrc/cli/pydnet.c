@@ -63,7 +63,8 @@ static void usage(FILE *out) {
             "      --size HxW       network input size (default: the model's nominal size,\n"
             "                       256x512 for PyD-Net); multiples of 2^num_levels\n"
             "      --repeat N       run N times; print the median time\n"
-            "      --stats          print the peak resident memory and the workspace size\n"
+            "      --stats          print the peak resident memory, the workspace size and the\n"
+            "                       packed weights' size\n"
             "  -q, --quiet          print nothing but errors\n"
             "  -h, --help           this help\n"
             "      --version        the program and weights-format versions\n"
@@ -435,11 +436,12 @@ int main(int argc, char **argv) {
     if (o.stats) {
         struct rusage usage;
         getrusage(RUSAGE_SELF, &usage);
-        printf("pydnet: peak resident memory %.1f MB (%ld KiB); workspace %.1f MB; %lld "
-               "parameters (%.1f MB of float32)\n",
+        printf("pydnet: peak resident memory %.1f MB (%ld KiB); workspace %.1f MB; packed weights "
+               "%.1f MB (%lld parameters, %.1f MB of float32)\n",
                (double)usage.ru_maxrss * 1024.0 / 1e6, (long)usage.ru_maxrss,
                (double)pydnet_workspace_size(model, o.level, o.net_height, o.net_width) / 1e6,
-               (long long)info.parameter_count, (double)info.parameter_count * 4.0 / 1e6);
+               (double)pydnet_weights_size(model) / 1e6, (long long)info.parameter_count,
+               (double)info.parameter_count * 4.0 / 1e6);
     }
 done:
     free(times);

@@ -200,6 +200,10 @@ PYDNET_API int32_t pydnet_get_isa(const pydnet_model *model);
 /* The pydnet_conv the model was loaded with (each layer's algorithm shows in pydnet_profile). */
 PYDNET_API int32_t pydnet_get_conv(const pydnet_model *model);
 
+/* Bytes of weights the model holds: every layer's weights packed (Winograd layers transformed)
+ * for its algorithm; the file's own copy is not kept. 0 for NULL. */
+PYDNET_API size_t pydnet_weights_size(const pydnet_model *model);
+
 /* A static name for a pydnet_isa: "auto", "scalar", "avx2", "avx512", "neon". */
 PYDNET_API const char *pydnet_isa_name(int32_t isa);
 

@@ -196,6 +196,10 @@ int32_t pydnet_get_isa(const pydnet_model *model) { return model != NULL ? model
 
 int32_t pydnet_get_conv(const pydnet_model *model) { return model != NULL ? model->conv : 0; }
 
+size_t pydnet_weights_size(const pydnet_model *model) {
+    return model != NULL ? model->arena_bytes : 0;
+}
+
 pydnet_status pydnet_workspace_create(const pydnet_model *model, pydnet_workspace **workspace,
                                       pydnet_error *error) {
     if (workspace == NULL) {

@@ -40,6 +40,7 @@ struct pydnet_model {
     pyd_conv_layer head[PYDNET_MAX_LEVELS];            /* L{k}.estimator.head (conv head) */
     pyd_deconv_layer upsampler[PYDNET_MAX_LEVELS];     /* L{k}.upsampler, k >= 2 */
     void *arena;            /* one allocation holding every packed tensor */
+    size_t arena_bytes;
     /* The threads of its inferences (NULL for one thread), owned by the model rather than by a
      * workspace: created at load, so that the caller-buffer entry point, which has no workspace
      * object, allocates nothing even on its first call, and shared by every inference on the

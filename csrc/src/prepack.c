@@ -84,7 +84,8 @@ pydnet_status pyd_prepack(pydnet_model *m, const pyd_tensor *list, size_t count,
                              "%llu floats of packed weights do not fit this target",
                              (unsigned long long)arena_floats);
     }
-    m->arena = pyd_aligned_alloc((size_t)arena_floats * sizeof(float));
+    m->arena_bytes = (size_t)arena_floats * sizeof(float);
+    m->arena = pyd_aligned_alloc(m->arena_bytes);
     float *scratch = malloc(scratch_floats * sizeof(float));
     if (m->arena == NULL || scratch == NULL) {
         free(scratch);

@@ -508,6 +508,7 @@ static void test_small_functions(void) {
     CHECK(pydnet_get_threads(NULL) == 0);
     CHECK(pydnet_get_isa(NULL) == 0);
     CHECK(pydnet_get_conv(NULL) == 0);
+    CHECK(pydnet_weights_size(NULL) == 0);
     pydnet_free(NULL);
     pydnet_workspace_free(NULL);
     pydnet_workspace *ws = (pydnet_workspace *)(uintptr_t)0x1;

@@ -780,6 +780,28 @@ static void test_hook_and_profile(void) {
     pydnet_free(model);
 }
 
+/* pydnet_weights_size: im2col packs every weight and bias once (padded to the micro-kernel's
+ * width), so at least the parameters' float32 bytes; Winograd F(6,3) keeps 64 transformed values
+ * for the 9 of each 3x3 kernel of the stride-1 layers, so more. */
+static void test_weights_size(void) {
+    CHECK(pydnet_weights_size(NULL) == 0);
+    pydnet_model *im2col = load_arch_conv("pydnet", 4, GEN_LAYOUT_CANONICAL, PYDNET_ISA_AUTO, 1,
+                                          PYDNET_CONV_IM2COL);
+    pydnet_model *wino = load_arch_conv("pydnet", 4, GEN_LAYOUT_CANONICAL, PYDNET_ISA_AUTO, 1,
+                                        PYDNET_CONV_WINOGRAD_F6);
+    pydnet_info info;
+    if (im2col != NULL && wino != NULL && CHECK(pydnet_get_info(im2col, &info) == PYDNET_OK)) {
+        const size_t floats = (size_t)info.parameter_count * sizeof(float);
+        CHECK(pydnet_weights_size(im2col) >= floats);
+        CHECK(pydnet_weights_size(im2col) < 2 * floats);
+        CHECK(pydnet_weights_size(wino) > pydnet_weights_size(im2col));
+        printf("    packed weights: im2col %.2f MB, winograd6 %.2f MB (%.2f MB of float32)\n",
+               pydnet_weights_size(im2col) / 1e6, pydnet_weights_size(wino) / 1e6, floats / 1e6);
+    }
+    pydnet_free(im2col);
+    pydnet_free(wino);
+}
+
 const test_case model_tests[] = {
     {"golden_torch_reference", test_golden},
     {"isas_match_scalar", test_isas_match_scalar},
@@ -789,6 +811,7 @@ const test_case model_tests[] = {
     {"frame_formats", test_frame_formats},
     {"frame_resized", test_frame_resized},
     {"workspace_size_and_buffer", test_workspace_size},
+    {"weights_size", test_weights_size},
     {"info", test_info},
     {"hook_and_profile", test_hook_and_profile},
     {NULL, NULL},
