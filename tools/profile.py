@@ -6,8 +6,10 @@
 Runs the network `repeats` times and prints one row per layer in execution order: name, kernel
 (algorithm and micro-kernel), output shape, multiply-accumulates, median ms, GFLOP/s and share of
 the total; then the median time of whole inferences, measured separately, against the sum of the
-rows. Layer times run from the barrier that ends the previous layer to the one that ends this one,
-so they include load imbalance between threads. $PYDNET_ISA forces an ISA.
+rows. A layer's time runs from its start to the barrier that ends it, so it includes load imbalance
+between threads. The layers of a band-fused group (kernel "..., band N": N rows of the group's
+last output a band) run band by band, interleaved; each row sums its layer's share of every band,
+so the group's rows add up to the group's time. $PYDNET_ISA forces an ISA.
 """
 
 from __future__ import annotations

@@ -148,7 +148,8 @@ typedef struct pydnet_layer_profile {
     char kernel[48];            /* the algorithm and micro-kernel that ran it */
     int32_t height, width, channels;   /* its output */
     int64_t macs;               /* multiply-accumulates */
-    double median_ms;           /* median over the repeats, from the end of the previous layer */
+    double median_ms;           /* median over the repeats of its time (a band-fused
+                                   layer's summed over the bands of its group) */
 } pydnet_layer_profile;
 
 typedef struct pydnet_model pydnet_model;
@@ -237,7 +238,9 @@ PYDNET_API pydnet_status pydnet_infer(const pydnet_model *model, pydnet_workspac
                                       int32_t out_width, pydnet_error *error);
 
 /* pydnet_infer, calling `hook` (if not NULL) with every layer's output as soon as it is computed,
- * in execution order. For checking against a reference; `hook` must not call into the model. */
+ * in execution order. For checking against a reference; `hook` must not call into the model.
+ * With a hook every layer's output is a whole map, so the pass runs layer by layer instead of
+ * band-fused (same results within rounding) in a workspace larger than pydnet_workspace_size. */
 PYDNET_API pydnet_status pydnet_infer_with_hook(const pydnet_model *model,
                                                 pydnet_workspace *workspace, const float *image,
                                                 int32_t height, int32_t width, int32_t level,

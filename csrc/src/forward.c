@@ -48,62 +48,77 @@ static float *buffer_at(const run_context *rc, uint64_t offset) {
                                      : (float *)(void *)(rc->base + (size_t)offset);
 }
 
-/* One step: its tasks on the model's threads, returning when all are done, then the observer. */
+/* A step's job, which its tasks read: one of these, on this frame. */
+typedef union step_job {
+    pyd_conv3x3_job conv;
+    pyd_wino_job wino;
+    pyd_deconv2x2_job deconv;
+    pyd_head_job head;
+    pyd_resize_job resize;
+} step_job;
+
+/* The shape of a conv step on its whole maps. */
+static pyd_conv3x3_shape conv_shape(const run_context *rc, const pyd_step *st) {
+    const int from_input = st->in == PYD_PLAN_INPUT;
+    return (pyd_conv3x3_shape){
+        .in_height = st->in_height,
+        .in_width = st->in_width,
+        .in_channels = st->conv->in_channels,
+        .in_stride = st->in_stride,
+        .out_height = st->out_height,
+        .out_width = st->out_width,
+        .out_channels = st->conv->out_channels,
+        .out_stride = st->out_stride,
+        .stride = st->conv->stride,
+        .pad_top = st->pad_top,
+        .pad_left = st->pad_left,
+        .activation = st->activation,
+        .alpha = rc->model->info.leaky_alpha,
+        .in_format = from_input ? rc->input->format : PYD_INPUT_F32,
+        .in_row_stride = from_input ? rc->input->row_stride : 0,
+    };
+}
+
+/* Runs layer c on shape s (which must outlive the call) from `in` into `out`, on the model's
+ * threads. */
+static void run_conv(const run_context *rc, const pyd_conv_layer *c, const pyd_conv3x3_shape *s,
+                     const void *in, float *out) {
+    const pydnet_model *m = rc->model;
+    float *scratch = buffer_at(rc, rc->plan->scratch);
+    const size_t scratch_stride = (size_t)rc->plan->scratch_per_thread;
+    step_job job;
+    if (c->winograd != NULL) {
+        job.wino = (pyd_wino_job){.transforms = c->winograd, .shape = s, .ukernel = c->ukernel,
+                                  .input = in, .packed = c->packed, .bias = c->bias,
+                                  .output = out, .scratch = scratch,
+                                  .scratch_stride = scratch_stride};
+        pyd_threadpool_parallelize(m->pool, pyd_wino_task, &job,
+                                   pyd_wino_job_init(&job.wino, m->threads));
+    } else {
+        job.conv = (pyd_conv3x3_job){.shape = s, .ukernel = c->ukernel, .input = in,
+                                     .packed = c->packed, .output = out, .scratch = scratch,
+                                     .scratch_stride = scratch_stride};
+        pyd_threadpool_parallelize(m->pool, pyd_conv3x3_task, &job,
+                                   pyd_conv3x3_job_init(&job.conv, m->threads));
+    }
+}
+
+/* One step: its tasks on the model's threads, returning when all are done. */
 static void run_step(const run_context *rc, const pyd_step *st) {
     const pydnet_model *m = rc->model;
     const pydnet_info *d = &m->info;
-    const network_input *input = rc->input;
-    const int from_input = st->in == PYD_PLAN_INPUT;
-    const void *in = from_input ? input->data : buffer_at(rc, st->in);
+    const void *in = st->in == PYD_PLAN_INPUT ? rc->input->data : buffer_at(rc, st->in);
     float *out = buffer_at(rc, st->out);
     float *scratch = buffer_at(rc, rc->plan->scratch);
     const size_t scratch_stride = (size_t)rc->plan->scratch_per_thread;
     pyd_task_fn task = NULL;
     size_t tasks = 0;
-    /* The step's job, which its tasks read: one of these, on this frame. */
-    union {
-        pyd_conv3x3_job conv;
-        pyd_wino_job wino;
-        pyd_deconv2x2_job deconv;
-        pyd_head_job head;
-        pyd_resize_job resize;
-    } job;
-    pyd_conv3x3_shape s;
+    step_job job;
     switch (st->kind) {
     case PYD_STEP_CONV: {
-        const pyd_conv_layer *c = st->conv;
-        s = (pyd_conv3x3_shape){
-            .in_height = st->in_height,
-            .in_width = st->in_width,
-            .in_channels = c->in_channels,
-            .in_stride = st->in_stride,
-            .out_height = st->out_height,
-            .out_width = st->out_width,
-            .out_channels = c->out_channels,
-            .out_stride = st->out_stride,
-            .stride = c->stride,
-            .pad_top = st->pad_top,
-            .pad_left = st->pad_left,
-            .activation = st->activation,
-            .alpha = d->leaky_alpha,
-            .in_format = from_input ? input->format : PYD_INPUT_F32,
-            .in_row_stride = from_input ? input->row_stride : 0,
-        };
-        if (c->winograd != NULL) {
-            job.wino = (pyd_wino_job){.transforms = c->winograd, .shape = &s,
-                                      .ukernel = c->ukernel, .input = in, .packed = c->packed,
-                                      .bias = c->bias, .output = out, .scratch = scratch,
-                                      .scratch_stride = scratch_stride};
-            task = pyd_wino_task;
-            tasks = pyd_wino_job_init(&job.wino, m->threads);
-        } else {
-            job.conv = (pyd_conv3x3_job){.shape = &s, .ukernel = c->ukernel, .input = in,
-                                         .packed = c->packed, .output = out, .scratch = scratch,
-                                         .scratch_stride = scratch_stride};
-            task = pyd_conv3x3_task;
-            tasks = pyd_conv3x3_job_init(&job.conv, m->threads);
-        }
-        break;
+        const pyd_conv3x3_shape s = conv_shape(rc, st);
+        run_conv(rc, st->conv, &s, in, out);
+        return;
     }
     case PYD_STEP_DECONV: {
         const pyd_deconv_layer *u = st->deconv;
@@ -138,8 +153,67 @@ static void run_step(const run_context *rc, const pyd_step *st) {
         break;
     }
     pyd_threadpool_parallelize(m->pool, task, &job, tasks);
-    if (rc->observer != NULL) {
-        rc->observer->on_layer(rc->observer->state, st, out);
+}
+
+static double observer_now(const pyd_observer *obs) {
+    return obs != NULL && obs->clock != NULL ? obs->clock() : 0.0;
+}
+
+/* Row `row` of a conv step's input `base` (shape s). */
+static const void *input_row(const pyd_conv3x3_shape *s, const void *base, int32_t row) {
+    const size_t element = s->in_format == PYD_INPUT_F32 ? sizeof(float) : 1;
+    const size_t per_row = s->in_row_stride > 0 ? (size_t)s->in_row_stride
+                                                : (size_t)s->in_width * (size_t)s->in_stride;
+    return (const uint8_t *)base + (size_t)row * per_row * element;
+}
+
+/* A band-fused group (plan.h), band after band: in each, every member first moves the rows its
+ * band buffer keeps to the front, then computes its new rows from the rows of its input the
+ * schedule kept. */
+static void run_group(const run_context *rc, const pyd_band_group *g) {
+    const pyd_step *steps = rc->plan->steps + g->first;
+    const int32_t count = g->count, height = steps[count - 1].out_height;
+    const pyd_observer *obs = rc->observer;
+    int32_t first[PYD_MAX_BAND_STEPS] = {0}, done[PYD_MAX_BAND_STEPS] = {0};
+    double seconds[PYD_MAX_BAND_STEPS] = {0};
+    for (int32_t end = 0; end < height;) {
+        end = end + g->band < height ? end + g->band : height;
+        int32_t was_first[PYD_MAX_BAND_STEPS], was_done[PYD_MAX_BAND_STEPS];
+        memcpy(was_first, first, sizeof first);
+        memcpy(was_done, done, sizeof done);
+        pyd_band_schedule(steps, count, end, first, done);
+        for (int32_t j = 0; j < count; j++) {
+            const pyd_step *st = &steps[j];
+            const double t0 = observer_now(obs);
+            const size_t out_row = (size_t)st->out_width * (size_t)st->out_stride;
+            float *out = buffer_at(rc, st->out);
+            if (first[j] > was_first[j]) {
+                memmove(out, out + (size_t)(first[j] - was_first[j]) * out_row,
+                        (size_t)(was_done[j] - first[j]) * out_row * sizeof(float));
+            }
+            if (done[j] > was_done[j]) {
+                /* Input rows [lo, hi) for output rows [was_done, done), as a sub-map whose pad
+                 * is the layer's only at the edges of the map. */
+                pyd_conv3x3_shape s = conv_shape(rc, st);
+                const int32_t top = was_done[j] * s.stride - st->pad_top;
+                const int32_t bottom = (done[j] - 1) * s.stride - st->pad_top + 3;
+                const int32_t lo = top > 0 ? top : 0;
+                const int32_t hi = bottom < st->in_height ? bottom : st->in_height;
+                const void *in = st->in == PYD_PLAN_INPUT ? rc->input->data
+                                                          : buffer_at(rc, st->in);
+                in = input_row(&s, in, lo - (j > 0 ? first[j - 1] : 0));
+                s.in_height = hi - lo;
+                s.out_height = done[j] - was_done[j];
+                s.pad_top = lo - top;
+                run_conv(rc, st->conv, &s, in,
+                         out + (size_t)(was_done[j] - (j + 1 < count ? first[j] : 0)) * out_row);
+            }
+            seconds[j] += observer_now(obs) - t0;
+        }
+    }
+    for (int32_t j = 0; obs != NULL && j < count; j++) {
+        obs->on_layer(obs->state, &steps[j],
+                      j + 1 < count ? NULL : buffer_at(rc, steps[j].out), seconds[j]);
     }
 }
 
@@ -147,6 +221,7 @@ static void run_step(const run_context *rc, const pyd_step *st) {
 static void forward(const run_context *rc, int32_t height, int32_t width) {
     const pydnet_model *m = rc->model;
     const network_input *input = rc->input;
+    const pyd_observer *obs = rc->observer;
     if (input->resize_from != NULL) {
         const pydnet_frame *f = input->resize_from;
         pyd_resize_job job = {.src = f->data, .src_height = f->height, .src_width = f->width,
@@ -157,8 +232,20 @@ static void forward(const run_context *rc, int32_t height, int32_t width) {
         pyd_threadpool_parallelize(m->pool, pyd_resize_task, &job,
                                    pyd_resize_job_init(&job, m->threads));
     }
-    for (int32_t i = 0; i < rc->plan->step_count; i++) {
-        run_step(rc, &rc->plan->steps[i]);
+    for (int32_t i = 0; i < rc->plan->step_count;) {
+        const pyd_step *st = &rc->plan->steps[i];
+        if (st->group >= 0) {
+            const pyd_band_group *g = &rc->plan->groups[st->group];
+            run_group(rc, g);
+            i += g->count;
+            continue;
+        }
+        const double t0 = observer_now(obs);
+        run_step(rc, st);
+        if (obs != NULL) {
+            obs->on_layer(obs->state, st, buffer_at(rc, st->out), observer_now(obs) - t0);
+        }
+        i++;
     }
 }
 
@@ -244,7 +331,8 @@ pydnet_status pyd_run(const pydnet_model *model, pydnet_workspace *workspace,
     }
     const int resize = frame->height != height || frame->width != width;
     pyd_plan p;
-    pyd_make_plan(model, height, width, level, out_height, out_width, resize, &p);
+    pyd_make_plan(model, height, width, level, out_height, out_width, resize,
+                  obs == NULL || obs->clock != NULL, &p);
     if (p.total > SIZE_MAX) {
         return pyd_set_error(error, PYDNET_ERROR_OUT_OF_MEMORY,
                              "a %llu-byte workspace does not fit this target's address space",
@@ -277,7 +365,8 @@ typedef struct hook_state {
     void *user_data;
 } hook_state;
 
-static void call_hook(void *state, const pyd_step *step, const float *data) {
+static void call_hook(void *state, const pyd_step *step, const float *data, double seconds) {
+    (void)seconds;
     const hook_state *h = state;
     if (step->kind == PYD_STEP_RESIZE) {
         return; /* the output itself, not a layer of the network */
@@ -293,7 +382,7 @@ pydnet_status pydnet_infer_with_hook(const pydnet_model *model, pydnet_workspace
                                      int32_t out_width, pydnet_layer_hook hook, void *user_data,
                                      pydnet_error *error) {
     hook_state state = {hook, user_data};
-    const pyd_observer obs = {call_hook, &state};
+    const pyd_observer obs = {call_hook, NULL, &state};
     const pydnet_status status = pyd_check_image_size(model, height, width, error);
     if (status != PYDNET_OK) {
         return status;

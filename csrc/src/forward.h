@@ -6,9 +6,13 @@
 #include "plan.h"
 
 /* Sees each step's output once the step is done, on the thread that called the inference, while
- * no other thread of it runs. */
+ * no other thread of it runs, with the seconds it took by `clock`. Without a clock the pass runs
+ * layer by layer, so that every output is a whole map; with one it runs as it does unobserved,
+ * and the members of a band-fused group come after the group, with their time summed over its
+ * bands and data NULL (but for the last member's output, which is whole). */
 typedef struct pyd_observer {
-    void (*on_layer)(void *state, const pyd_step *step, const float *data);
+    void (*on_layer)(void *state, const pyd_step *step, const float *data, double seconds);
+    double (*clock)(void);      /* a monotonic clock in seconds, or NULL */
     void *state;
 } pyd_observer;
 

@@ -39,6 +39,7 @@ static pyd_step *add_step(pyd_plan *p, pyd_step_kind kind, const char *name, uin
     pyd_step *s = &p->steps[p->step_count++];
     memset(s, 0, sizeof *s);
     s->kind = kind;
+    s->group = -1;
     snprintf(s->name, sizeof s->name, "%s", name);
     s->in = in;
     s->out = out;
@@ -66,32 +67,166 @@ static void add_conv(const pydnet_model *m, pyd_plan *p, const char *name, const
     s->macs = (int64_t)s->out_height * s->out_width * 9 * c->in_channels * c->out_channels;
 }
 
+static int32_t gcd(int32_t a, int32_t b) { return b == 0 ? a : gcd(b, a % b); }
+
+static uint64_t div_up(uint64_t a, uint64_t b) { return (a + b - 1) / b; }
+
+/* The share of micro-kernel rows doing useful work when a band of `band` rows of each member's
+ * output (w wide) runs on `threads` threads, weighted by the members' multiply-accumulates. A
+ * band's Winograd tiles (or im2col pixels) fill whole micro-kernel rows only if their count is
+ * a multiple of MR, and those rows are shared among the threads: 43 F(6,3) tiles a row of 256
+ * pixels fill 4 rows of 14 (77%), three tile rows 10 (92%). */
+static double band_utilization(const pyd_conv_layer *const *chain, int32_t count, int32_t band,
+                               int32_t w, uint64_t threads) {
+    double useful = 0.0, weight = 0.0;
+    for (int32_t j = 0; j < count; j++) {
+        const pyd_conv_layer *c = chain[j];
+        const uint64_t m = c->algorithm == PYD_CONV_ALGORITHM_IM2COL ? 1 : (uint64_t)c->algorithm;
+        /* every member's output has the last one's size: those past the first have stride 1 */
+        const uint64_t tiles = div_up((uint64_t)w, m) * div_up((uint64_t)band, m);
+        const uint64_t mr = c->ukernel->mr, per_thread = div_up(div_up(tiles, mr), threads);
+        const double macs = (double)c->in_channels * (double)c->out_channels;
+        useful += macs * (double)tiles / (double)(per_thread * threads * mr);
+        weight += macs;
+    }
+    return useful / weight;
+}
+
+/* The band of a chain of layers with h x w outputs whose intermediate outputs (all but the last
+ * layer's) take row_bytes a row, or 0 to run it layer by layer: the smallest multiple of every
+ * member's output tile (whole Winograd tiles in every band), from a sixteenth of the map (and 4
+ * rows) to a quarter (at most 16 bands: each costs every member a handoff to the threads), that
+ * keeps 90% of the micro-kernels' rows busy (band_utilization: a thinner band computes more
+ * padding than it saves memory traffic), else the busiest above 75%, on one thread and on two
+ * (this machine's cores). Not on the model's thread count: the band sets how every output is
+ * computed, which must not depend on the threads. A 256x512 input's level-1 decoder gets 18
+ * rows, 4.1 MB of band buffers: the two 2 MiB L2s of this machine. Chains whose intermediates take at most 1 MiB run whole (they stay in cache anyway),
+ * and so do those whose bands would keep fewer than 75% of the rows busy. */
+static int32_t chain_band(const pyd_conv_layer *const *chain, int32_t count, int32_t h, int32_t w,
+                          uint64_t row_bytes) {
+    int32_t tile = 1;
+    for (int32_t j = 0; j < count; j++) {
+        const pyd_conv_layer *c = chain[j];
+        const int32_t t = c->algorithm == PYD_CONV_ALGORITHM_IM2COL ? 1 : (int32_t)c->algorithm;
+        tile = tile / gcd(tile, t) * t;
+        if (j > 0 && c->stride != 1) {
+            return 0; /* a member past the first reads a band buffer: stride 1 only */
+        }
+    }
+    if ((uint64_t)h * row_bytes <= ((uint64_t)1 << 20)) {
+        return 0;
+    }
+    const int32_t least = h / 16 > 4 ? h / 16 : 4;
+    int32_t best = 0;
+    double best_utilization = 0.75;
+    for (int32_t band = tile * (int32_t)div_up((uint64_t)least, (uint64_t)tile); band * 4 <= h;
+         band += tile) {
+        const double one = band_utilization(chain, count, band, w, 1);
+        const double two = band_utilization(chain, count, band, w, 2);
+        const double u = one < two ? one : two;
+        if (u >= 0.9) {
+            return band;
+        }
+        if (u > best_utilization) {
+            best = band;
+            best_utilization = u;
+        }
+    }
+    return best;
+}
+
+void pyd_band_schedule(const pyd_step *steps, int32_t count, int32_t end, int32_t *first,
+                       int32_t *done) {
+    for (int32_t j = 0; j + 1 < count; j++) {
+        /* the first row member j + 1 reads for its next output rows */
+        const int32_t keep = done[j + 1] * steps[j + 1].conv->stride - steps[j + 1].pad_top;
+        first[j] = keep > first[j] ? (keep < done[j] ? keep : done[j]) : first[j];
+    }
+    int32_t need = end;
+    for (int32_t j = count - 1; j >= 0; j--) {
+        const int32_t rows = need < steps[j].out_height ? need : steps[j].out_height;
+        done[j] = rows > done[j] ? rows : done[j];
+        need = (rows - 1) * steps[j].conv->stride - steps[j].pad_top + 3;
+    }
+}
+
+/* Makes steps [first, first + count) of p a band-fused group of `band` rows: every member but the
+ * last writes a band buffer in the plan's band region, sized by running the schedule. Returns the
+ * bytes of the group's buffers. */
+static uint64_t add_group(pyd_plan *p, int32_t first, int32_t count, int32_t band) {
+    pyd_step *steps = &p->steps[first];
+    int32_t start[PYD_MAX_BAND_STEPS] = {0}, done[PYD_MAX_BAND_STEPS] = {0};
+    int32_t rows[PYD_MAX_BAND_STEPS] = {0};
+    const int32_t height = steps[count - 1].out_height;
+    for (int32_t end = 0; end < height;) {
+        end = end + band < height ? end + band : height;
+        pyd_band_schedule(steps, count, end, start, done);
+        for (int32_t j = 0; j < count; j++) {
+            rows[j] = done[j] - start[j] > rows[j] ? done[j] - start[j] : rows[j];
+        }
+    }
+    const int32_t g = p->group_count++;
+    p->groups[g] = (pyd_band_group){first, count, band};
+    uint64_t at = 0;
+    for (int32_t j = 0; j < count; j++) {
+        steps[j].group = g;
+        if (j + 1 < count) {
+            steps[j].band_rows = rows[j];
+            steps[j].out = steps[j + 1].in = at; /* relative: pyd_make_plan adds p->bands */
+            at += align_up((uint64_t)rows[j] * (uint64_t)steps[j].out_width *
+                           (uint64_t)steps[j].out_stride * sizeof(float));
+        }
+    }
+    return at;
+}
+
 void pyd_make_plan(const pydnet_model *m, int32_t height, int32_t width, int32_t level,
-                   int32_t out_height, int32_t out_width, int resize_input, pyd_plan *p) {
+                   int32_t out_height, int32_t out_width, int resize_input, int fuse,
+                   pyd_plan *p) {
     const pydnet_info *d = &m->info;
     const int32_t levels = d->num_levels;
     /* concat[i]: the features of level i and, beside them, the upsampled decoder output of level
      * i + 1. temp[0] takes the conv{i}a outputs and decoder layers 0 and 2, temp[1] layers 1 and
-     * 3 and, before any decoder runs, the resized frame: each is sized by what it holds. */
+     * 3 and, before any decoder runs, the resized frame: each is sized by what it holds. In a
+     * band-fused group (conv{i}a and conv{i}b; a decoder's four layers) every layer but the last
+     * writes a band buffer instead, in the band region after everything else, which the groups
+     * share (one runs at a time). */
     uint64_t concat[PYDNET_MAX_LEVELS + 1];
     int32_t concat_stride[PYDNET_MAX_LEVELS + 1];
-    uint64_t temp[2], temp_floats[2] = {0, 0}, scratch = 0, at = 0;
+    int32_t encoder_band[PYDNET_MAX_LEVELS + 1], decoder_band[PYDNET_MAX_LEVELS + 1];
+    uint64_t temp[2], temp_floats[2] = {0, 0}, scratch = 0, bands = 0, at = 0;
+    const uint64_t intermediate = (uint64_t)d->decoder_channels[0] + d->decoder_channels[1] +
+                                  d->decoder_channels[2];
     memset(p, 0, sizeof *p);
     for (int32_t i = 1; i <= levels; i++) {
-        const uint64_t pixels = (uint64_t)(height >> i) * (uint64_t)(width >> i);
+        const int32_t h = height >> i, w = width >> i;
+        const uint64_t pixels = (uint64_t)h * (uint64_t)w;
         const int32_t c = d->encoder_channels[i - 1];
         /* Only a level whose decoder runs, below the top, receives upsampled channels. */
         concat_stride[i] = c + (i >= level && i < levels ? d->upsampler_channels : 0);
         concat[i] = at;
         at += align_up(pixels * (uint64_t)concat_stride[i] * sizeof(float));
-        temp_floats[0] = max_size(temp_floats[0], pixels * (uint64_t)c);
-        scratch = max_size(scratch, conv_scratch(&m->encoder[i - 1][0]));
-        scratch = max_size(scratch, conv_scratch(&m->encoder[i - 1][1]));
+        const pyd_conv_layer *encoder[2] = {&m->encoder[i - 1][0], &m->encoder[i - 1][1]};
+        encoder_band[i] =
+            fuse ? chain_band(encoder, 2, h, w, (uint64_t)w * (uint64_t)c * sizeof(float)) : 0;
+        if (encoder_band[i] == 0) {
+            temp_floats[0] = max_size(temp_floats[0], pixels * (uint64_t)c);
+        }
+        scratch = max_size(scratch, conv_scratch(encoder[0]));
+        scratch = max_size(scratch, conv_scratch(encoder[1]));
+        decoder_band[i] = 0;
         if (i >= level) {
+            const pyd_conv_layer *decoder[4] = {&m->decoder[i - 1][0], &m->decoder[i - 1][1],
+                                                &m->decoder[i - 1][2], &m->decoder[i - 1][3]};
+            decoder_band[i] =
+                fuse ? chain_band(decoder, 4, h, w, (uint64_t)w * intermediate * sizeof(float))
+                     : 0;
             for (int j = 0; j < 4; j++) {
-                temp_floats[j % 2] =
-                    max_size(temp_floats[j % 2], pixels * (uint64_t)d->decoder_channels[j]);
-                scratch = max_size(scratch, conv_scratch(&m->decoder[i - 1][j]));
+                if (decoder_band[i] == 0 || j == 3) {
+                    temp_floats[j % 2] =
+                        max_size(temp_floats[j % 2], pixels * (uint64_t)d->decoder_channels[j]);
+                }
+                scratch = max_size(scratch, conv_scratch(decoder[j]));
             }
             if (i > level) {
                 const pyd_deconv_layer *u = &m->upsampler[i - 1];
@@ -117,7 +252,7 @@ void pyd_make_plan(const pydnet_model *m, int32_t height, int32_t width, int32_t
     at += p->scratch_per_thread * (uint64_t)m->threads * sizeof(float);
     const uint64_t head = at;
     at += align_up((uint64_t)(height >> level) * (uint64_t)(width >> level) * sizeof(float));
-    p->total = at;
+    p->bands = at;
 
     /* Encoder: conv{i}a (stride 2) into temp[0], conv{i}b into the level's concat buffer. The
      * first layer reads the network input in its own format (8-bit frames in place). */
@@ -126,12 +261,16 @@ void pyd_make_plan(const pydnet_model *m, int32_t height, int32_t width, int32_t
     int32_t in_stride = 3;
     for (int32_t i = 1; i <= levels; i++) {
         const int32_t h = height >> i, w = width >> i, c = d->encoder_channels[i - 1];
+        const int32_t first = p->step_count;
         snprintf(name, sizeof name, "pyramid.conv%da", (int)i);
         add_conv(m, p, name, &m->encoder[i - 1][0], in, h * 2, w * 2, in_stride, temp[0], c,
                  PYD_ACTIVATION_LEAKY_RELU);
         snprintf(name, sizeof name, "pyramid.conv%db", (int)i);
         add_conv(m, p, name, &m->encoder[i - 1][1], temp[0], h, w, c, concat[i],
                  concat_stride[i], PYD_ACTIVATION_LEAKY_RELU);
+        if (encoder_band[i] > 0) {
+            bands = max_size(bands, add_group(p, first, 2, encoder_band[i]));
+        }
         in = concat[i];
         in_stride = concat_stride[i];
     }
@@ -140,6 +279,7 @@ void pyd_make_plan(const pydnet_model *m, int32_t height, int32_t width, int32_t
      * channels the level above wrote, and ends in temp[1] (disp6, no activation). */
     for (int32_t k = levels; k >= level; k--) {
         const int32_t h = height >> k, w = width >> k;
+        const int32_t first = p->step_count;
         in = concat[k];
         in_stride = concat_stride[k];
         for (int j = 0; j < 4; j++) {
@@ -149,6 +289,9 @@ void pyd_make_plan(const pydnet_model *m, int32_t height, int32_t width, int32_t
                      j < 3 ? PYD_ACTIVATION_LEAKY_RELU : PYD_ACTIVATION_NONE);
             in = temp[j % 2];
             in_stride = d->decoder_channels[j];
+        }
+        if (decoder_band[k] > 0) {
+            bands = max_size(bands, add_group(p, first, 4, decoder_band[k]));
         }
         if (k > level) {
             /* Into the channels of the level below past its features. */
@@ -198,6 +341,14 @@ void pyd_make_plan(const pydnet_model *m, int32_t height, int32_t width, int32_t
     s->out_height = out_height;
     s->out_width = out_width;
     s->out_channels = s->out_stride = 1;
+    /* The band buffers last: their offsets were relative to the band region. */
+    for (int32_t i = 0; i < p->step_count; i++) {
+        if (p->steps[i].band_rows > 0) {
+            p->steps[i].out += p->bands;
+            p->steps[i + 1].in += p->bands;
+        }
+    }
+    p->total = p->bands + bands;
 }
 
 pydnet_status pyd_check_level(const pydnet_model *model, int32_t level, pydnet_error *error) {
@@ -253,7 +404,7 @@ size_t pydnet_workspace_size(const pydnet_model *model, int32_t level, int32_t n
     }
     /* The largest plan: with the resized frame; the output size does not change it. */
     pyd_plan p;
-    pyd_make_plan(model, net_height, net_width, level, 0, 0, 1, &p);
+    pyd_make_plan(model, net_height, net_width, level, 0, 0, 1, 1, &p);
     if (p.total > SIZE_MAX - PYD_ALIGNMENT) {
         return 0;
     }

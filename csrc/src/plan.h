@@ -36,7 +36,24 @@ typedef struct pyd_step {
     int32_t pad_top, pad_left;          /* PYD_STEP_CONV */
     int32_t activation;                 /* a pyd_activation */
     int64_t macs;                       /* multiply-accumulates */
+    int32_t group;                      /* its pyd_band_group in the plan, or -1 */
+    int32_t band_rows;                  /* > 0: `out` is a band buffer of this many rows (a
+                                           member of a group but its last), not a whole map */
 } pyd_step;
+
+/* A band-fused group (the depth-first schedule of Alwani et al., "Fused-layer CNN
+ * accelerators", MICRO 2016): steps [first, first + count), 3x3 convolutions each reading the one
+ * before (all but the first stride 1), run band by band: every band computes the next `band`
+ * rows of the last member's output, and of each member before it the rows the next one needs
+ * for them (pyd_band_schedule). A member but the last writes into a band buffer that keeps the
+ * rows of halo its reader still needs from the band before, so nothing is computed twice and a
+ * band's activations stay in cache instead of filling whole maps. */
+#define PYD_MAX_BAND_STEPS 4
+
+typedef struct pyd_band_group {
+    int32_t first, count;               /* count <= PYD_MAX_BAND_STEPS */
+    int32_t band;                       /* rows of the last member's output a band */
+} pyd_band_group;
 
 /* Sizes are computed in 64 bits and checked against SIZE_MAX before use, so a large input on a
  * 32-bit target fails instead of wrapping (64-bit targets cannot reach the limit). */
@@ -44,16 +61,28 @@ typedef struct pyd_plan {
     uint64_t input;                 /* the resized frame, when there is one */
     uint64_t scratch;               /* im2col panels and Winograd blocks, one share per thread */
     uint64_t scratch_per_thread;    /* floats */
+    uint64_t bands;                 /* the band buffers of the groups (one group at a time) */
     uint64_t total;                 /* bytes of the whole block */
-    int32_t step_count;
+    int32_t step_count, group_count;
     pyd_step steps[PYD_MAX_STEPS];
+    pyd_band_group groups[2 * PYDNET_MAX_LEVELS];  /* an encoder level and a decoder each */
 } pyd_plan;
 
 /* The plan of a pass at `level` on a network input of height x width (valid: pyd_check_level,
  * pyd_network_size), ending in an out_height x out_width disparity; resize_input: the frame is
- * resized into the workspace first. */
+ * resized into the workspace first; fuse: the large decoders run as band-fused groups (else every
+ * layer's output is a whole map, as a layer hook sees them). */
 void pyd_make_plan(const pydnet_model *model, int32_t height, int32_t width, int32_t level,
-                   int32_t out_height, int32_t out_width, int resize_input, pyd_plan *plan);
+                   int32_t out_height, int32_t out_width, int resize_input, int fuse,
+                   pyd_plan *plan);
+
+/* The band schedule of a group's members `steps[0 .. count)`, shared by the plan (which sizes the
+ * band buffers by it) and the forward pass: given first[j], the row at the start of member j's
+ * band buffer, and done[j], the rows of its output computed, before a band, sets them to what
+ * they are after the band that ends at row `end` of the last member's output. A member's buffer
+ * drops the rows its reader no longer needs, and it computes the rows the next one needs. */
+void pyd_band_schedule(const pyd_step *steps, int32_t count, int32_t end, int32_t *first,
+                       int32_t *done);
 
 /* The checks of a pass's geometry, each filling `error` (which may be NULL) when it fails. */
 pydnet_status pyd_check_level(const pydnet_model *model, int32_t level, pydnet_error *error);

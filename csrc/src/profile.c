@@ -21,15 +21,14 @@ typedef struct profile_state {
     pydnet_layer_profile *rows;     /* one run's layers */
     double *times;                  /* [repeat][layer] seconds */
     int32_t layer, layers, repeat;
-    double last;
+    const pyd_plan *plan;           /* the pass's: its band groups */
 } profile_state;
 
-static void record_layer(void *state, const pyd_step *step, const float *data) {
+static void record_layer(void *state, const pyd_step *step, const float *data, double seconds) {
     (void)data;
     profile_state *ps = state;
-    const double t = now_seconds();
     if (ps->layer < ps->layers) {
-        ps->times[(size_t)ps->repeat * (size_t)ps->layers + (size_t)ps->layer] = t - ps->last;
+        ps->times[(size_t)ps->repeat * (size_t)ps->layers + (size_t)ps->layer] = seconds;
         if (ps->repeat == 0) {
             pydnet_layer_profile *row = &ps->rows[ps->layer];
             snprintf(row->name, sizeof row->name, "%s", step->name);
@@ -39,8 +38,12 @@ static void record_layer(void *state, const pyd_step *step, const float *data) {
                 const char *u = strstr(step->ukernel->name, "ukernel_");
                 shape = u != NULL ? u + strlen("ukernel_") : step->ukernel->name;
             }
-            snprintf(row->kernel, sizeof row->kernel, "%s%s%s", step->algorithm,
-                     step->ukernel != NULL ? " " : "", shape);
+            char band[24] = "";
+            if (step->group >= 0) {
+                snprintf(band, sizeof band, ", band %d", (int)ps->plan->groups[step->group].band);
+            }
+            snprintf(row->kernel, sizeof row->kernel, "%s%s%s%s", step->algorithm,
+                     step->ukernel != NULL ? " " : "", shape, band);
             row->height = step->out_height;
             row->width = step->out_width;
             row->channels = step->out_channels;
@@ -48,7 +51,6 @@ static void record_layer(void *state, const pyd_step *step, const float *data) {
         }
     }
     ps->layer++;
-    ps->last = t;
 }
 
 pydnet_status pydnet_profile(const pydnet_model *model, pydnet_workspace *workspace,
@@ -72,7 +74,7 @@ pydnet_status pydnet_profile(const pydnet_model *model, pydnet_workspace *worksp
     }
     /* A row per step of the pass's plan. */
     pyd_plan plan;
-    pyd_make_plan(model, height, width, level, height, width, 0, &plan);
+    pyd_make_plan(model, height, width, level, height, width, 0, 1, &plan);
     const int32_t layers = plan.step_count;
     const size_t out_floats = (size_t)height * (size_t)width;
     float *out = malloc(out_floats * sizeof(float));
@@ -85,15 +87,14 @@ pydnet_status pydnet_profile(const pydnet_model *model, pydnet_workspace *worksp
         return pyd_set_error(error, PYDNET_ERROR_OUT_OF_MEMORY, "out of memory");
     }
     const pydnet_frame frame = pyd_image_frame(image, height, width);
-    profile_state ps = {all, times, 0, layers, 0, 0.0};
-    const pyd_observer obs = {record_layer, &ps};
+    profile_state ps = {all, times, 0, layers, 0, &plan};
+    const pyd_observer obs = {record_layer, now_seconds, &ps};
     /* One warm-up pass grows the workspace and the caches. */
     status = pyd_run(model, workspace, &frame, height, width, level, out, height, width, NULL,
                      error);
     for (int32_t r = 0; r < repeats && status == PYDNET_OK; r++) {
         ps.repeat = r;
         ps.layer = 0;
-        ps.last = now_seconds();
         status = pyd_run(model, workspace, &frame, height, width, level, out, height, width, &obs,
                          error);
     }

@@ -114,14 +114,17 @@ int main(int argc, char **argv) {
                 failed++;
                 continue;
             }
-            const int32_t nh = info.num_levels == 6 ? 64 : 32, nw = 128;
+            /* PyD-Net at its nominal size, where the large decoders and the first encoder
+             * level run band-fused. */
+            const int32_t nh = info.num_levels == 6 ? 256 : 32;
+            const int32_t nw = info.num_levels == 6 ? 512 : 128;
             /* frames: at the network size (read in place), and another size (resized) */
             const int32_t sizes[][2] = {{nh, nw}, {50, 70}};
             const int32_t formats[] = {PYDNET_FORMAT_RGB_U8, PYDNET_FORMAT_BGR_U8,
                                        PYDNET_FORMAT_RGB_F32};
             const size_t need = pydnet_workspace_size(model, 1, nh, nw);
             uint8_t *buffer = xmalloc(need + 1);
-            float *out = xmalloc((size_t)256 * 256 * sizeof(float));
+            float *out = xmalloc((size_t)nh * nw * sizeof(float));
             void *pixels = xmalloc((size_t)nh * nw * 3 * sizeof(float) + 64);
             memset(pixels, 0x40, (size_t)nh * nw * 3 * sizeof(float) + 64); /* f32: 3.0039 */
             float *fp = pixels;
