@@ -127,7 +127,7 @@ static int32_t chain_band(const pyd_conv_layer *const *chain, int32_t count, int
         if (u >= 0.9) {
             return band;
         }
-        if (u > best_utilization) {
+        if (u > best_utilization + 1e-6) { /* a tie (up to rounding) keeps the thinner band */
             best = band;
             best_utilization = u;
         }
