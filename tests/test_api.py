@@ -268,11 +268,12 @@ def test_profile_rows(model):
         assert rows[name]["macs"] == macs, name
     assert rows["L2.estimator.disp4"]["shape"] == (64, 128, 64)
     assert rows["resize"]["shape"] == (256, 512, 1)
-    # The 64x128 decoder runs band-fused (its 96-, 64- and 32-channel maps take 6.3 MB whole),
-    # the 32x64 one layer by layer.
-    for j in range(3, 7):
-        assert ", band " in rows[f"L2.estimator.disp{j}"]["kernel"]
-        assert ", band " not in rows[f"L3.estimator.disp{j}"]["kernel"]
+    # The 128x256 decoder runs band-fused (its 96-, 64- and 32-channel maps take 25 MB whole),
+    # the 64x128 one (6.3 MB) and every other layer one at a time.
+    assert not any(", band " in r["kernel"] for r in result["layers"])
+    fused = {r["name"]: r["kernel"] for r in model.profile(x, level=1, repeats=1)["layers"]}
+    for name, kernel in fused.items():
+        assert (", band " in kernel) == name.startswith("L1.estimator."), (name, kernel)
     assert all(r["median_ms"] >= 0 for r in result["layers"]) and result["total_ms"] > 0
     with pytest.raises(InvalidInputError):
         model.profile(x, level=2, repeats=0)

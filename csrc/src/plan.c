@@ -100,8 +100,11 @@ static double band_utilization(const pyd_conv_layer *const *chain, int32_t count
  * padding than it saves memory traffic), else the busiest above 75%, on one thread and on two
  * (this machine's cores). Not on the model's thread count: the band sets how every output is
  * computed, which must not depend on the threads. A 256x512 input's level-1 decoder gets 18
- * rows, 4.1 MB of band buffers: the two 2 MiB L2s of this machine. Chains whose intermediates take at most 1 MiB run whole (they stay in cache anyway),
- * and so do those whose bands would keep fewer than 75% of the rows busy. */
+ * rows, 4.1 MB of band buffers: the two 2 MiB L2s of this machine. Chains whose intermediates
+ * take at most 8 MiB run whole, and so do those whose bands would keep fewer than 75% of the
+ * rows busy: at 256x512 the level-2 decoder (6.3 MB) ran 8-13% slower in bands (a handoff to
+ * the threads per member and band, on maps that mostly stay in L3 anyway), while the level-1
+ * decoder (25 MB) costs 0-2%, for 12 MB less memory. */
 static int32_t chain_band(const pyd_conv_layer *const *chain, int32_t count, int32_t h, int32_t w,
                           uint64_t row_bytes) {
     int32_t tile = 1;
@@ -113,7 +116,7 @@ static int32_t chain_band(const pyd_conv_layer *const *chain, int32_t count, int
             return 0; /* a member past the first reads a band buffer: stride 1 only */
         }
     }
-    if ((uint64_t)h * row_bytes <= ((uint64_t)1 << 20)) {
+    if ((uint64_t)h * row_bytes <= ((uint64_t)8 << 20)) {
         return 0;
     }
     const int32_t least = h / 16 > 4 ? h / 16 : 4;

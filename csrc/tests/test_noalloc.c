@@ -114,9 +114,9 @@ int main(int argc, char **argv) {
                 failed++;
                 continue;
             }
-            /* PyD-Net at 128x256, where its level-1 decoder runs band-fused. */
-            const int32_t nh = info.num_levels == 6 ? 128 : 32;
-            const int32_t nw = info.num_levels == 6 ? 256 : 128;
+            /* PyD-Net at its nominal 256x512, where its level-1 decoder runs band-fused. */
+            const int32_t nh = info.num_levels == 6 ? 256 : 32;
+            const int32_t nw = info.num_levels == 6 ? 512 : 128;
             /* frames: at the network size (read in place), and another size (resized) */
             const int32_t sizes[][2] = {{nh, nw}, {50, 70}};
             const int32_t formats[] = {PYDNET_FORMAT_RGB_U8, PYDNET_FORMAT_BGR_U8,
