@@ -64,6 +64,17 @@ void pyd_resize_task(void *context, uint32_t thread, size_t task) {
             source_coord((int32_t)y, j->src_height, j->dst_height, j->mode, &y0, &y1, &fy);
             const size_t r0 = (size_t)y0 * row_stride, r1 = (size_t)y1 * row_stride;
             float *out = j->dst + (y * (size_t)j->dst_width + (size_t)x_begin) * c;
+            if (j->format == PYD_INPUT_F32 && c == 1) {
+                /* The disparity, every pass's last step: one float a pixel, no format to test
+                 * per sample; the same arithmetic as below. */
+                const float *s0 = (const float *)j->src + r0, *s1 = (const float *)j->src + r1;
+                for (int32_t i = 0; i < n; i++) {
+                    const float top = s0[x0[i]] + (s0[x1[i]] - s0[x0[i]]) * fx[i];
+                    const float bottom = s1[x0[i]] + (s1[x1[i]] - s1[x0[i]]) * fx[i];
+                    out[i] = top + (bottom - top) * fy;
+                }
+                continue;
+            }
             for (int32_t i = 0; i < n; i++) {
                 const size_t a = (size_t)x0[i] * c, b = (size_t)x1[i] * c;
                 for (size_t ch = 0; ch < c; ch++) {
