@@ -135,10 +135,11 @@ size_t pyd_conv3x3_job_init(pyd_conv3x3_job *job, int threads) {
     const size_t pixels = (size_t)s->out_height * (size_t)s->out_width;
     const size_t k = 9 * (size_t)s->in_channels, mr = job->ukernel->mr;
     const size_t blocks = div_up((size_t)s->out_channels, job->ukernel->nr);
-    /* Panels of whole tiles, about four per thread where the layer is large enough, and for
+    /* Panels of whole tiles, at least four per thread where the layer is large enough (rounded
+     * down: 10 tiles in panels of 2 gave 3 panels to one thread and 2 to the other), and for
      * small layers the output channel blocks split too so that every thread has work. */
     const size_t tiles = div_up(pixels, mr);
-    size_t per_panel = div_up(tiles, 4 * (size_t)threads);
+    size_t per_panel = tiles / (4 * (size_t)threads);
     const size_t cap = tiles_per_panel_max(k, mr);
     per_panel = per_panel < 1 ? 1 : per_panel > cap ? cap : per_panel;
     const size_t panels = div_up(tiles, per_panel);

@@ -90,9 +90,12 @@ size_t pyd_wino_job_init(pyd_wino_job *job, int threads) {
     const size_t mr = job->ukernel->mr;
     const size_t tiles = div_up((size_t)s->out_width, (size_t)m) *
                          div_up((size_t)s->out_height, (size_t)m);
-    /* Blocks of whole micro-kernel tiles, small enough for about four per thread. */
+    /* Blocks of whole micro-kernel tiles, small enough for at least four per thread: rounded
+     * down, as a band of 129 tiles cut in 28s made 5 blocks, 3 for one thread and 2 for the
+     * other, where 14s make 10. */
     const size_t nt = block_tiles_max(m, s->in_channels, s->out_channels, mr);
-    const size_t balanced = div_up(div_up(tiles, 4 * (size_t)threads), mr) * mr;
+    const size_t share = tiles / (4 * (size_t)threads) / mr * mr;
+    const size_t balanced = share > mr ? share : mr;
     job->block_tiles = balanced < nt ? balanced : nt;
     return div_up(tiles, job->block_tiles);
 }
