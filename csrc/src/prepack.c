@@ -12,9 +12,11 @@
  * The automatic rule comes from per-layer measurements of the three algorithms on this engine
  * (tools/profile.py with $PYDNET_CONV, 2 threads, AVX-512, 256x512 input): Winograd needs enough
  * tiles to amortise its transforms, and its weights take 4x (F(4,3)) or 7x (F(6,3)) the memory.
- * Maps under 32 pixels a side (at the model's nominal input) keep im2col (at 16 it was at most
- * 10% slower and 4x smaller); F(4,3) is fastest from 32 to 64 a side, F(6,3) (fewer, larger
- * tiles) by a few percent from 128. Forced Winograd takes F(6,3) from 96 a side, else F(4,3). */
+ * Maps under 16 pixels a side (at the model's nominal input) keep im2col (at 8 F(4,3) was no
+ * faster, and 4x larger); F(4,3) is fastest from 16 to 64 a side (at 16, since the transforms
+ * handle partial channel vectors with masked moves, 11% less time for a whole level-3 pass on one
+ * thread and 12% on two, in alternating runs), F(6,3) (fewer, larger tiles) by a few percent from
+ * 128. Forced Winograd takes F(6,3) from 96 a side, else F(4,3). */
 static pyd_conv_algorithm choose_algorithm(const pydnet_model *m, const pyd_conv_layer *c) {
     if (c->stride != 1 || m->conv == PYDNET_CONV_IM2COL) {
         return PYD_CONV_ALGORITHM_IM2COL;
@@ -28,7 +30,7 @@ static pyd_conv_algorithm choose_algorithm(const pydnet_model *m, const pyd_conv
         return side >= 96 ? PYD_CONV_ALGORITHM_WINOGRAD_F6 : PYD_CONV_ALGORITHM_WINOGRAD_F4;
     default:
         return side >= 96   ? PYD_CONV_ALGORITHM_WINOGRAD_F6
-               : side >= 32 ? PYD_CONV_ALGORITHM_WINOGRAD_F4
+               : side >= 16 ? PYD_CONV_ALGORITHM_WINOGRAD_F4
                             : PYD_CONV_ALGORITHM_IM2COL;
     }
 }
