@@ -7,7 +7,8 @@
 #define VLOAD(p) _mm256_loadu_ps(p)
 #define VSTORE(p, v) _mm256_storeu_ps(p, v)
 /* the lanes below n: maskload and maskstore touch only those, and fault on no other */
-#define VLANES(n) _mm256_cmpgt_epi32(_mm256_set1_epi32((int)(n)), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7))
+#define VLANES(n)                                                                                 \
+    _mm256_cmpgt_epi32(_mm256_set1_epi32((int)(n)), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7))
 #define VLOAD_N(p, n) _mm256_maskload_ps(p, VLANES(n))
 #define VSTORE_N(p, v, n) _mm256_maskstore_ps(p, VLANES(n), v)
 #define VZERO() _mm256_setzero_ps()

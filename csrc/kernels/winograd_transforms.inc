@@ -86,10 +86,11 @@ static inline VEC load_n(const float *p, size_t n) {
     }
 #ifdef VLOAD_N
     return VLOAD_N(p, n);
-#endif
+#else
     float tmp[VL] = {0};
     memcpy(tmp, p, n * sizeof(float));
     return VLOAD(tmp);
+#endif
 }
 
 static inline void store_n(float *p, VEC v, size_t n) {
@@ -99,11 +100,11 @@ static inline void store_n(float *p, VEC v, size_t n) {
     }
 #ifdef VSTORE_N
     VSTORE_N(p, v, n);
-    return;
-#endif
+#else
     float tmp[VL];
     VSTORE(tmp, v);
     memcpy(p, tmp, n * sizeof(float));
+#endif
 }
 
 /* Input transform of tiles [first, first + count) into v ([alpha^2][nt][cin]); tiles up to
