@@ -73,6 +73,28 @@ def test_network_matches_reference(pair, size, isa, conv):
         assert want.std() > 1e-3 and 0.0 < want.min() and want.max() < 0.3
 
 
+@pytest.mark.parametrize("conv", ["im2col", "auto"])
+@pytest.mark.parametrize("padding,resize", CONVENTIONS)
+def test_large_input_band_fused_matches_reference(padding, resize, conv):
+    """At 768x1024 the first encoder level (conv1a's output: 12.6 MB), and the level-1, -2 and -3
+    decoders run band-fused, a stride-2 first member among them, which the nominal sizes never
+    fuse: against the float64 reference, as every other pass."""
+    model = pydnet_engine.load_bytes(model_bytes(padding, resize), threads=2, conv=conv)
+    net = reference_model(padding, resize)
+    x = random_input(768, 1024, seed=5)
+    kernels = {r["name"]: r["kernel"] for r in model.profile(x, level=1, repeats=1)["layers"]}
+    fused = {name for name, kernel in kernels.items() if ", band " in kernel}
+    assert {"pyramid.conv1a", "pyramid.conv1b"} <= fused
+    assert {f"L{k}.estimator.disp{j}" for k in (1, 2, 3) for j in range(3, 7)} <= fused
+    tolerance = TOLERANCE if conv == "im2col" else WINOGRAD_TOLERANCE
+    for level in (1, 3):
+        got = model.run_network(x, level)
+        want = reference_disparity(net, x, level, (768, 1024), resize)
+        err = np.abs(got - want).max()
+        assert err <= tolerance, f"level {level}: max abs error {err:.3g}"
+        assert want.std() > 1e-3
+
+
 PHOTO_CASES = [("im2col", None), ("winograd6", None), ("winograd4", None)] + [
     ("winograd", isa)
     for isa in ISAS  # F(6,3) on level 1, F(4,3) below, on each ISA's kernels
