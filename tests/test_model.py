@@ -93,6 +93,13 @@ def test_large_input_band_fused_matches_reference(padding, resize, conv):
         err = np.abs(got - want).max()
         assert err <= tolerance, f"level {level}: max abs error {err:.3g}"
         assert want.std() > 1e-3
+    # An 8-bit frame at the network size is read in place by the fused first layer, which
+    # normalises as it gathers: the same values as numpy's conversion in prepare().
+    frame = (np.random.default_rng(5).random((768, 1024, 3)) * 255).astype(np.uint8)
+    np.testing.assert_array_equal(
+        model.infer(frame, level=1, size=(768, 1024)),
+        model.run_network(model.prepare(frame, size=(768, 1024)), 1),
+    )
 
 
 PHOTO_CASES = [("im2col", None), ("winograd6", None), ("winograd4", None)] + [
