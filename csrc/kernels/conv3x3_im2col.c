@@ -4,6 +4,7 @@
 #include <string.h>
 
 #include "../common/aligned_alloc.h"
+#include "../common/copy_floats.h"
 #include "../src/threadpool.h" /* pyd_threadpool_run: the entry points that take a thread count */
 #include "kernels.h"
 
@@ -45,18 +46,6 @@ static size_t tiles_per_panel_max(size_t k, size_t mr) {
 size_t pyd_conv3x3_scratch_floats(int32_t in_channels, uint32_t mr) {
     const size_t k = 9 * (size_t)in_channels;
     return tiles_per_panel_max(k, mr) * mr * k;
-}
-
-/* memcpy, with the short runs of the first layers (three RGB taps: 9 floats; 16 channels: 16 or
- * 48) as fixed-size copies the compiler inlines as a few vector moves. */
-static inline void copy_floats(float *dst, const float *src, size_t n) {
-    switch (n) {
-    case 3: memcpy(dst, src, 3 * sizeof(float)); break;
-    case 9: memcpy(dst, src, 9 * sizeof(float)); break;
-    case 16: memcpy(dst, src, 16 * sizeof(float)); break;
-    case 48: memcpy(dst, src, 48 * sizeof(float)); break;
-    default: memcpy(dst, src, n * sizeof(float)); break;
-    }
 }
 
 /* One tap of an 8-bit frame: three values normalised to [0, 1], BGR reordered to RGB. */
@@ -107,7 +96,7 @@ static void im2col_panel(const pyd_conv3x3_shape *s, const void *input, size_t f
             }
             const float *row = (const float *)input + (size_t)iy * row_stride;
             if (dense_rows && inside_x) {
-                copy_floats(taps, row + (size_t)ix0 * cin, 3 * cin);
+                pyd_copy_floats(taps, row + (size_t)ix0 * cin, 3 * cin);
                 continue;
             }
             for (int32_t kx = 0; kx < 3; kx++) {
@@ -116,7 +105,7 @@ static void im2col_panel(const pyd_conv3x3_shape *s, const void *input, size_t f
                 if (ix < 0 || ix >= s->in_width) {
                     memset(tap, 0, cin * sizeof(float));
                 } else {
-                    copy_floats(tap, row + (size_t)ix * (size_t)s->in_stride, cin);
+                    pyd_copy_floats(tap, row + (size_t)ix * (size_t)s->in_stride, cin);
                 }
             }
         }

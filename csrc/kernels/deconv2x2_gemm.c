@@ -4,6 +4,7 @@
 #include <string.h>
 
 #include "../common/aligned_alloc.h"
+#include "../common/copy_floats.h"
 #include "../src/threadpool.h" /* pyd_threadpool_run: the entry points that take a thread count */
 #include "kernels.h"
 
@@ -75,13 +76,8 @@ void pyd_deconv2x2_task(void *context, uint32_t thread, size_t task) {
         for (size_t r = 0; r < rows; r++) {
             const size_t y = (first + r) / in_width, x = (first + r) % in_width;
             for (size_t q = 0; q < 4; q++) {
-                float *dst = job->output + ((2 * y + q / 2) * ow + 2 * x + q % 2) * out_stride;
-                const float *src = tile + r * n + q * cout;
-                if (cout == 8) { /* PyD-Net's upsamplers: a fixed copy the compiler inlines */
-                    memcpy(dst, src, 8 * sizeof(float));
-                } else {
-                    memcpy(dst, src, cout * sizeof(float));
-                }
+                pyd_copy_floats(job->output + ((2 * y + q / 2) * ow + 2 * x + q % 2) * out_stride,
+                                tile + r * n + q * cout, cout);
             }
         }
     }
