@@ -2,8 +2,9 @@
 # (build_ffi.py at the project root), so both compile the same files with the same per-file flags.
 
 # The engine, one role a file; calls go one way: api -> parse, prepack; forward -> plan ->
-# kernels; profile -> forward. error.c is the leaf they all report through.
+# kernels; profile -> forward; tune -> api, profile. error.c is the leaf they all report through.
 PYDNET_SOURCES = src/api.c src/parse.c src/prepack.c src/plan.c src/forward.c src/profile.c \
+	src/tune.c \
 	src/error.c src/threadpool.c \
 	kernels/dispatch.c kernels/gemm_scalar.c kernels/conv3x3_im2col.c \
 	kernels/conv3x3_winograd.c kernels/winograd_scalar.c kernels/deconv2x2_gemm.c \

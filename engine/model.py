@@ -16,7 +16,8 @@ import numpy as np
 
 from ._pydnet import ffi, lib
 from .constants import CONVS, ISAS, MAX_FRAME_SIDE, MAX_INPUT_SIDE
-from .errors import InvalidInputError, UntrainedModelWarning, error_for_status
+from .errors import InvalidInputError, UntrainedModelWarning, WeightsIOError, error_for_status
+from .plans import MEASURE, measure_plan, plan_cache_path, read_cached, write_cached
 from .weights import OUTPUTS, PADDINGS, RESIZES, size_pair
 
 
@@ -226,6 +227,14 @@ class Model:
         self.threads = int(lib.pydnet_get_threads(self._handle))
         self.isa = ffi.string(lib.pydnet_isa_name(lib.pydnet_get_isa(self._handle))).decode()
         self.conv = CONVS[lib.pydnet_get_conv(self._handle)]
+
+    @property
+    def plan(self) -> str:
+        """The algorithm of every 3x3 convolution layer, as a plan string: load(..., plan=...)
+        takes it back."""
+        buffer = ffi.new("char[]", lib.PYDNET_PLAN_SIZE)
+        lib.pydnet_get_plan(self._handle, buffer, lib.PYDNET_PLAN_SIZE)
+        return ffi.string(buffer).decode()
 
     def __repr__(self) -> str:
         i = self.info
@@ -487,13 +496,54 @@ def _finish_load(status: int, out: Any, error: Any, source: str) -> Model:
     return model
 
 
-def _options(threads: Any, isa: Any, conv: Any) -> Any:
+def _options(threads: Any, isa: Any, conv: Any, plan: Any = None) -> tuple[Any, Any]:
+    """The pydnet_options of a load, and the buffer its plan points to (keep it alive)."""
     options = ffi.new("pydnet_options *")
     lib.pydnet_options_init(options)
     options.threads = _check_threads(threads)
     options.isa = _check_choice("isa", isa, ISAS)
     options.conv = _check_choice("conv", conv, CONVS)
-    return options
+    text = None
+    if plan is not None:
+        if not isinstance(plan, str):
+            raise InvalidInputError(
+                f"plan must be a str (a Model's .plan, or 'measure'), got {type(plan).__name__}"
+            )
+        try:
+            encoded = plan.encode("ascii")
+        except UnicodeEncodeError:
+            raise InvalidInputError(
+                f"plan {plan[:60]!r} is not ASCII; give a Model's .plan, or 'measure'"
+            ) from None
+        if b"\0" in encoded or len(encoded) >= lib.PYDNET_PLAN_SIZE:
+            raise InvalidInputError(
+                f"plan must be under {lib.PYDNET_PLAN_SIZE} characters with no NUL; give a "
+                "Model's .plan, or 'measure'"
+            )
+        text = ffi.new("char[]", encoded)
+        options.plan = text
+    return options, text
+
+
+def _measured_plan(data: Any, threads: Any, isa: Any, conv: Any) -> str:
+    """The plan of this machine for weights `data`: from the cache if a valid one is there,
+    else measured (and cached)."""
+    options, _ = _options(threads, isa, conv)
+    path = plan_cache_path(bytes(data), options.threads, ISAS[options.isa], (0, 0))
+    cached = read_cached(path)
+    if cached is not None:
+        check, _text = _options(threads, isa, conv, cached)
+        out = ffi.new("pydnet_model **")
+        error = ffi.new("pydnet_error *")
+        with ffi.from_buffer(data) as buffer:
+            status = lib.pydnet_load_from_memory(buffer, ffi.sizeof(buffer), check, out, error)
+        if status == lib.PYDNET_OK:
+            lib.pydnet_free(out[0])
+            return cached
+        # else a damaged cache file: measured again below, then replaced
+    plan = measure_plan(data, options, (0, 0))
+    write_cached(path, plan)
+    return plan
 
 
 def load(
@@ -502,18 +552,31 @@ def load(
     *,
     isa: str | None = None,
     conv: str | None = None,
+    plan: str | None = None,
 ) -> Model:
     """Loads a weights.bin file (see tools/convert.py). threads: None for all cores. isa: "auto"
     (the best this CPU supports), or force "scalar", "avx2", "avx512" or "neon" (an ISA the CPU
     lacks raises UnsupportedError); None reads $PYDNET_ISA, else "auto". conv: the algorithm of
     the stride-1 convolutions, "auto" (per layer by map size), "im2col", "winograd" (F(6,3) or
-    F(4,3) by size), "winograd4" or "winograd6"; None reads $PYDNET_CONV, else "auto"."""
+    F(4,3) by size), "winograd4" or "winograd6"; None reads $PYDNET_CONV, else "auto". plan:
+    per-layer algorithms, overriding conv for the layers it names: a Model's .plan, or
+    "measure" for the fastest on this machine (measured once, about a second, then cached per
+    weights, CPU, isa and threads; see pydnet_engine.plans)."""
     if not isinstance(path, (str, os.PathLike)):
         raise InvalidInputError(f"path must be a str or os.PathLike, got {type(path).__name__}")
     encoded = os.fsencode(path)
     if b"\0" in encoded:
         raise InvalidInputError(f"path {os.fspath(path)!r} contains a NUL character")
-    options = _options(threads, isa, conv)
+    if plan == MEASURE:
+        try:
+            with open(encoded, "rb") as f:
+                data = f.read()
+        except OSError as e:
+            raise WeightsIOError(
+                f"cannot read weights file {os.fspath(path)!r}: {e.strerror}"
+            ) from None
+        return load_bytes(data, threads, os.fspath(path), isa=isa, conv=conv, plan=plan)
+    options, _plan = _options(threads, isa, conv, plan)
     out = ffi.new("pydnet_model **")
     error = ffi.new("pydnet_error *")
     status = lib.pydnet_load_from_file(encoded, options, out, error)
@@ -527,13 +590,17 @@ def load_bytes(
     *,
     isa: str | None = None,
     conv: str | None = None,
+    plan: str | None = None,
 ) -> Model:
     """Loads a weights.bin image held in memory; arguments as for load()."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise InvalidInputError(f"data must be bytes, got {type(data).__name__}")
     if isinstance(data, memoryview) and not data.c_contiguous:
         data = data.tobytes()  # its bytes in order: what a contiguous view would hold
-    options = _options(threads, isa, conv)
+    if plan == MEASURE:
+        _options(threads, isa, conv)  # bad arguments fail before any measurement
+        plan = _measured_plan(data, threads, isa, conv)
+    options, _plan = _options(threads, isa, conv, plan)
     out = ffi.new("pydnet_model **")
     error = ffi.new("pydnet_error *")
     # Released on return, so no buffer export of `data` outlives the call (not even through a

@@ -162,9 +162,40 @@ def test_cli_output_equals_python(
     np.testing.assert_array_equal(read_pgm16(pgm), expected.astype(np.uint16))
 
 
+@pytest.mark.filterwarnings("ignore::pydnet_engine.UntrainedModelWarning")
+def test_cli_measured_plan(c_build: Path, pydnet_weights: Path, astronaut_ppm, tmp_path: Path):
+    """--plan measure prints the plan it measured and runs with it; that plan given back to the
+    CLI and to pydnet_engine gives the same output, and its layers ran as it says."""
+    ppm, img = astronaut_ppm
+    pfm = tmp_path / "d.pfm"
+    base = [c_build / "pydnet", "-w", pydnet_weights, "-i", ppm, "-o", pfm, "--threads", 2]
+    result = _run([*base, "--plan", "measure"])
+    assert result.returncode == 0, result.stderr
+    lines = [ln for ln in result.stdout.splitlines() if ln.startswith("pydnet: plan: ")]
+    assert len(lines) == 1
+    plan = lines[0].removeprefix("pydnet: plan: ")
+    measured = read_pfm(pfm)
+    assert _run([*base, "--plan", plan, "-q"]).returncode == 0
+    np.testing.assert_array_equal(read_pfm(pfm), measured)
+    model = pydnet_engine.load(pydnet_weights, threads=2, plan=plan)
+    assert set(plan.split(",")) <= set(model.plan.split(","))
+    diff = float(np.abs(measured.astype(np.float64) - model.infer(img, 1)).max())
+    assert diff <= 1e-6, f"CLI vs Python max |difference| {diff:.3g}"
+
+
 @pytest.mark.parametrize(
     "case",
-    ["missing weights", "missing image", "bad ppm", "bad weights", "bad level", "no args"],
+    [
+        "missing weights",
+        "missing image",
+        "bad ppm",
+        "bad weights",
+        "bad level",
+        "no args",
+        "bad plan",
+        "measure missing weights",
+        "measure bad weights",
+    ],
 )
 def test_cli_errors(c_build: Path, pydnet_weights: Path, astronaut_ppm, tmp_path: Path, case):
     """Each failure: a non-zero exit status (not a signal) and a message on stderr."""
@@ -181,7 +212,11 @@ def test_cli_errors(c_build: Path, pydnet_weights: Path, astronaut_ppm, tmp_path
         "bad weights": ["-w", bad_weights, "-i", ppm, "-o", out],
         "bad level": ["-w", pydnet_weights, "-i", ppm, "-o", out, "--level", 7],
         "no args": [],
-    }[case]
+        "bad plan": ["-w", pydnet_weights, "-i", ppm, "-o", out, "--plan", "L1.disp3=fast"],
+        "measure missing weights": ["-w", tmp_path / "none.bin", "-i", ppm, "-o", out,
+                                    "--plan", "measure"],
+        "measure bad weights": ["-w", bad_weights, "-i", ppm, "-o", out, "--plan", "measure"],
+    }[case]  # fmt: skip
     result = _run([c_build / "pydnet", *args])
     assert result.returncode in (1, 2), f"exit status {result.returncode}: {result.stderr}"
     assert result.stderr.startswith("pydnet: ") and len(result.stderr.strip()) > 12

@@ -81,7 +81,8 @@ IROS18 = {"encoder_channels": (16, 32, 64, 96, 128, 192), "decoder_channels": (9
 def _runner(kind: str, spec: dict):
     """A dict level -> run() (returns the HxW output) for one runtime, set up in the worker, and
     its version. A kind "engine@N:CONV" is the engine at N threads with convolution algorithm CONV
-    (both optional), to compare thread counts and algorithms in the same run."""
+    (both optional), to compare thread counts and algorithms in the same run; CONV "measure" is
+    the plan of this machine (load(plan="measure"), measured or taken from the plan cache)."""
     threads, levels = spec["threads"], spec["levels"]
     x = np.load(spec["input"])  # HxWx3 float32 at the network size
     base, _, conv = kind.partition(":")
@@ -94,10 +95,14 @@ def _runner(kind: str, spec: dict):
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", pydnet_engine.UntrainedModelWarning)
-            model = pydnet_engine.load(spec["weights"], threads=threads, conv=conv or None)
+            if conv == "measure":
+                model = pydnet_engine.load(spec["weights"], threads=threads, plan="measure")
+            else:
+                model = pydnet_engine.load(spec["weights"], threads=threads, conv=conv or None)
         for level in levels:
             runs[level] = lambda level=level: model.run_network(x, level)
-        return runs, f"pydnet_engine {pydnet_engine.__version__} (isa {model.isa}, {model.conv})"
+        setting = "measured plan" if conv == "measure" else model.conv
+        return runs, f"pydnet_engine {pydnet_engine.__version__} (isa {model.isa}, {setting})"
     version = ""
     for level in levels:
         files = spec["models"].get((FORMATS[base], level))
@@ -173,7 +178,9 @@ def _check_runtime(kind: str) -> bool:
     base, _, count = head.partition("@")
     if base != "engine":
         return base in FORMATS and not (count or conv)
-    return (not count or (count.isdigit() and int(count) >= 1)) and (not conv or conv in CONVS)
+    return (not count or (count.isdigit() and int(count) >= 1)) and (
+        not conv or conv in CONVS or conv == "measure"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -201,7 +208,8 @@ def main(argv: list[str] | None = None) -> int:
         "--runtimes", nargs="+",
         default=["engine", "torch", "onnxruntime", "openvino", "ncnn", "tflite"],
         help=f"engine, {', '.join(FORMATS)}, or engine@N:CONV: the engine at N threads and/or "
-        f"with convolution algorithm CONV ({', '.join(CONVS)})",
+        f"with convolution algorithm CONV ({', '.join(CONVS)}, or measure: the plan of this "
+        "machine)",
     )  # fmt: skip
     args = parser.parse_args(argv)
     for kind in args.runtimes:

@@ -60,6 +60,10 @@ static void usage(FILE *out) {
             "      --isa NAME       auto (default), scalar, avx2, avx512 or neon\n"
             "      --conv NAME      stride-1 convolutions: auto (default: Winograd on large\n"
             "                       maps), im2col (least memory), winograd, winograd4, winograd6\n"
+            "      --plan PLAN      per-layer algorithms, as 'measure' prints them (layers it\n"
+            "                       does not name follow --conv); 'measure': time every layer\n"
+            "                       with each algorithm on this machine first (about a second),\n"
+            "                       print the fastest as a plan to reuse, and run with it\n"
             "      --size HxW       network input size (default: the model's nominal size,\n"
             "                       256x512 for PyD-Net); multiples of 2^num_levels\n"
             "      --repeat N       run N times; print the median time\n"
@@ -98,6 +102,7 @@ static int fail(int code, const char *format, ...) {
 typedef struct options {
     const char *weights, *input, *output;
     int32_t level, threads, isa, conv;
+    const char *plan;               /* NULL, "measure" or a plan string */
     int32_t net_height, net_width;  /* 0, 0: nominal */
     int32_t repeat;
     int stats, quiet;
@@ -147,7 +152,7 @@ static int parse_name(const char *text, const char *(*name_of)(int32_t), int32_t
 }
 
 /* Options without a short form. */
-enum { OPT_ISA = 256, OPT_CONV, OPT_SIZE, OPT_REPEAT, OPT_STATS, OPT_VERSION };
+enum { OPT_ISA = 256, OPT_CONV, OPT_PLAN, OPT_SIZE, OPT_REPEAT, OPT_STATS, OPT_VERSION };
 
 static const struct option long_options[] = {
     {"weights", required_argument, NULL, 'w'},
@@ -157,6 +162,7 @@ static const struct option long_options[] = {
     {"threads", required_argument, NULL, 't'},
     {"isa", required_argument, NULL, OPT_ISA},
     {"conv", required_argument, NULL, OPT_CONV},
+    {"plan", required_argument, NULL, OPT_PLAN},
     {"size", required_argument, NULL, OPT_SIZE},
     {"repeat", required_argument, NULL, OPT_REPEAT},
     {"stats", no_argument, NULL, OPT_STATS},
@@ -225,6 +231,12 @@ static int parse_args(int argc, char **argv, options *o, int *done) {
                             "--conv '%s': give auto, im2col, winograd, winograd4 or winograd6",
                             value);
             }
+            break;
+        case OPT_PLAN:
+            if (strlen(value) >= PYDNET_PLAN_SIZE) {
+                return fail(EXIT_USAGE, "--plan: at most %d characters", PYDNET_PLAN_SIZE - 1);
+            }
+            o->plan = value;
             break;
         case OPT_ISA:
             if (parse_name(value, pydnet_isa_name, PYDNET_ISA_NEON, &o->isa) != 0) {
@@ -316,6 +328,53 @@ static double now_ms(void) {
     return 1e3 * (double)ts.tv_sec + 1e-6 * (double)ts.tv_nsec;
 }
 
+/* --plan measure: the weights file read whole, then pydnet_measure_plan into plan. */
+static int measure_plan(const char *path, const pydnet_options *popts, int32_t net_height,
+                        int32_t net_width, char plan[PYDNET_PLAN_SIZE]) {
+    FILE *f = fopen(path, "rb");
+    if (f == NULL) {
+        return fail(EXIT_FAILED, "cannot open the weights '%s'", path);
+    }
+    size_t size = 0, capacity = 0;
+    unsigned char *data = NULL;
+    for (;;) {
+        if (size == capacity) {
+            capacity = capacity ? 2 * capacity : (size_t)1 << 20;
+            unsigned char *grown = capacity <= ((size_t)1 << 30) ? realloc(data, capacity) : NULL;
+            if (grown == NULL) {
+                free(data);
+                fclose(f);
+                return fail(EXIT_FAILED, "the weights '%s' are too large (over 1 GiB) or memory "
+                                         "ran out", path);
+            }
+            data = grown;
+        }
+        const size_t got = fread(data + size, 1, capacity - size, f);
+        size += got;
+        if (got == 0) {
+            break;
+        }
+    }
+    const int read_error = ferror(f);
+    fclose(f);
+    if (read_error) {
+        free(data);
+        return fail(EXIT_FAILED, "cannot read the weights '%s'", path);
+    }
+    pydnet_error error;
+    const pydnet_status status = pydnet_measure_plan(data, size, popts, net_height, net_width, 3,
+                                                     plan, PYDNET_PLAN_SIZE, &error);
+    free(data);
+    if (status != PYDNET_OK) {
+        return fail(status == PYDNET_ERROR_INVALID_ARGUMENT || status == PYDNET_ERROR_UNSUPPORTED
+                        ? EXIT_USAGE
+                        : EXIT_FAILED,
+                    "cannot measure a plan for '%s': %s: %s", path, pydnet_status_string(status),
+                    error.message);
+    }
+    return EXIT_OK;
+}
+
 int main(int argc, char **argv) {
     options o;
     int done = 0;
@@ -340,6 +399,20 @@ int main(int argc, char **argv) {
     popts.threads = o.threads;
     popts.isa = o.isa;
     popts.conv = o.conv;
+    char measured[PYDNET_PLAN_SIZE];
+    if (o.plan != NULL && strcmp(o.plan, "measure") == 0) {
+        code = measure_plan(o.weights, &popts, o.net_height, o.net_width, measured);
+        if (code != EXIT_OK) {
+            free(img.rgb);
+            return code;
+        }
+        if (!o.quiet) {
+            printf("pydnet: plan: %s\n", measured);
+        }
+        popts.plan = measured;
+    } else {
+        popts.plan = o.plan;
+    }
     pydnet_model *model = NULL;
     pydnet_workspace *workspace = NULL;
     float *disparity = NULL;

@@ -140,7 +140,17 @@ typedef struct pydnet_options {
     int32_t threads;            /* threads per inference; 0 = the CPUs the process may use */
     int32_t isa;                /* a pydnet_isa; a forced ISA the CPU lacks fails the load */
     int32_t conv;               /* a pydnet_conv; stride-2 layers always use im2col */
+    /* NULL, or a per-layer plan as pydnet_measure_plan and pydnet_get_plan write it:
+     * "name=algorithm" entries separated by commas, e.g.
+     * "pyramid.conv1b=winograd4,L1.estimator.disp3=winograd6", each a 3x3 convolution layer
+     * (names as in pydnet_tensor_view) and im2col, winograd4 or winograd6 (stride-2 layers:
+     * im2col only). Listed layers take their algorithm from it, the others from `conv`. Not kept
+     * past the load; a malformed plan fails the load with PYDNET_ERROR_INVALID_ARGUMENT. */
+    const char *plan;
 } pydnet_options;
+
+/* Bytes that always hold a plan string and its NUL (pydnet_measure_plan, pydnet_get_plan). */
+#define PYDNET_PLAN_SIZE 2048
 
 /* One row of pydnet_profile: a layer in execution order. */
 typedef struct pydnet_layer_profile {
@@ -171,7 +181,7 @@ typedef void (*pydnet_layer_hook)(void *user_data, const pydnet_tensor_view *vie
 /* A static string naming a status, e.g. "PYDNET_ERROR_CHECKSUM". */
 PYDNET_API const char *pydnet_status_string(pydnet_status status);
 
-/* Sets `options` to the defaults (threads = 0: all cores; isa and conv = auto). */
+/* Sets `options` to the defaults (threads = 0: all cores; isa and conv = auto; no plan). */
 PYDNET_API void pydnet_options_init(pydnet_options *options);
 
 /* Loads a weights.bin file. `options` may be NULL for the defaults. On success *model is a new
@@ -200,6 +210,25 @@ PYDNET_API int32_t pydnet_get_isa(const pydnet_model *model);
 
 /* The pydnet_conv the model was loaded with (each layer's algorithm shows in pydnet_profile). */
 PYDNET_API int32_t pydnet_get_conv(const pydnet_model *model);
+
+/* Writes the algorithm of every 3x3 convolution layer of the model, in the format of
+ * pydnet_options.plan, into `plan` (plan_size bytes, NUL-terminated, truncated if too small;
+ * PYDNET_PLAN_SIZE is always enough). Returns the length of the whole string (without the NUL),
+ * or 0 for a NULL model. */
+PYDNET_API size_t pydnet_get_plan(const pydnet_model *model, char *plan, size_t plan_size);
+
+/* The plan of this machine: loads the weights (as pydnet_load_from_memory, with `options`' threads
+ * and ISA) once for each algorithm, times every layer of level-1 passes on a net_height x
+ * net_width input (0, 0: the nominal size) in `rounds` alternating rounds (1..100; each a few
+ * passes a model), and writes into `plan` (plan_size bytes, at least PYDNET_PLAN_SIZE) the
+ * fastest algorithm of every stride-1 layer that a level-1 pass runs. Load with it in
+ * pydnet_options.plan; cache it per model, CPU, ISA and thread count (it takes about a second).
+ * The timings are those of this process's CPU at the time of the call: a busy machine gives a
+ * worse plan, never a wrong result (every plan computes the same outputs within rounding). */
+PYDNET_API pydnet_status pydnet_measure_plan(const void *data, size_t size,
+                                             const pydnet_options *options, int32_t net_height,
+                                             int32_t net_width, int32_t rounds, char *plan,
+                                             size_t plan_size, pydnet_error *error);
 
 /* Bytes of weights the model holds: every layer's weights packed (Winograd layers transformed)
  * for its algorithm; the file's own copy is not kept. 0 for NULL. */

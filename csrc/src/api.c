@@ -60,6 +60,7 @@ void pydnet_options_init(pydnet_options *options) {
         options->threads = 0;
         options->isa = PYDNET_ISA_AUTO;
         options->conv = PYDNET_CONV_AUTO;
+        options->plan = NULL;
     }
 }
 
@@ -121,7 +122,7 @@ pydnet_status pydnet_load_from_memory(const void *data, size_t size, const pydne
     size_t count = 0;
     pydnet_status status = pyd_parse_weights(data, size, m, tensors, &count, error);
     if (status == PYDNET_OK) {
-        status = pyd_prepack(m, tensors, count, error);
+        status = pyd_prepack(m, tensors, count, opts.plan, error);
     }
     free(tensors);
     if (status == PYDNET_OK && m->threads > 1) {
@@ -216,6 +217,16 @@ int32_t pydnet_get_conv(const pydnet_model *model) { return model != NULL ? mode
 
 size_t pydnet_weights_size(const pydnet_model *model) {
     return model != NULL ? model->arena_bytes : 0;
+}
+
+size_t pydnet_get_plan(const pydnet_model *model, char *plan, size_t plan_size) {
+    if (model == NULL) {
+        if (plan != NULL && plan_size > 0) {
+            plan[0] = '\0';
+        }
+        return 0;
+    }
+    return pyd_plan_string(model, plan_size > 0 ? plan : NULL, plan != NULL ? plan_size : 0);
 }
 
 pydnet_status pydnet_workspace_create(const pydnet_model *model, pydnet_workspace **workspace,

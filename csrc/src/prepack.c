@@ -1,6 +1,7 @@
 /* prepack.c: the load-time half of the engine (as ncnn and XNNPACK do it): the algorithm and
  * micro-kernel of every layer, chosen once, and its weights transformed and packed once for them,
  * so that inference only reads. */
+#include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 
@@ -35,6 +36,149 @@ static pyd_conv_algorithm choose_algorithm(const pydnet_model *m, const pyd_conv
     }
 }
 
+void pyd_conv_layer_name(const pydnet_model *m, const pyd_conv_layer *c, char *name,
+                         size_t size) {
+    const pyd_conv_layer *encoder = &m->encoder[0][0], *decoder = &m->decoder[0][0];
+    if (c >= encoder && c < encoder + 2 * PYDNET_MAX_LEVELS) {
+        const int i = (int)(c - encoder);
+        snprintf(name, size, "pyramid.conv%d%c", i / 2 + 1, i % 2 ? 'b' : 'a');
+    } else if (c >= decoder && c < decoder + 4 * PYDNET_MAX_LEVELS) {
+        const int i = (int)(c - decoder);
+        snprintf(name, size, "L%d.estimator.disp%d", i / 4 + 1, i % 4 + 3);
+    } else {
+        snprintf(name, size, "L%d.disparity", (int)(c - m->head) + 1);
+    }
+}
+
+static const char *algorithm_name(pyd_conv_algorithm a) {
+    return a == PYD_CONV_ALGORITHM_WINOGRAD_F6   ? "winograd6"
+           : a == PYD_CONV_ALGORITHM_WINOGRAD_F4 ? "winograd4"
+                                                 : "im2col";
+}
+
+size_t pyd_plan_string(const pydnet_model *m, char *plan, size_t size) {
+    size_t length = 0;
+    const pyd_conv_layer *layers[2 * PYDNET_MAX_LEVELS + 5 * PYDNET_MAX_LEVELS];
+    size_t n = 0;
+    /* Execution order: the encoder, the decoders from the top level down, the heads. */
+    for (int32_t i = 0; i < m->info.num_levels; i++) {
+        layers[n++] = &m->encoder[i][0];
+        layers[n++] = &m->encoder[i][1];
+    }
+    for (int32_t k = m->info.num_levels - 1; k >= 0; k--) {
+        for (int j = 0; j < 4; j++) {
+            layers[n++] = &m->decoder[k][j];
+        }
+    }
+    for (int32_t k = 0; k < PYDNET_MAX_LEVELS; k++) {
+        layers[n++] = &m->head[k];
+    }
+    if (size > 0) {
+        plan[0] = '\0';
+    }
+    for (size_t i = 0; i < n; i++) {
+        if (layers[i]->ukernel == NULL) {
+            continue; /* not in this model (a head it has no output for) */
+        }
+        char name[32];
+        pyd_conv_layer_name(m, layers[i], name, sizeof name);
+        const int w = snprintf(length < size ? plan + length : NULL,
+                               length < size ? size - length : 0, "%s%s=%s",
+                               length > 0 ? "," : "", name,
+                               algorithm_name(layers[i]->algorithm));
+        length += w > 0 ? (size_t)w : 0;
+    }
+    return length;
+}
+
+/* Parses a plan (pydnet_options.plan) against the model's layers, list[0 .. count): chosen[i]
+ * becomes the algorithm of the conv layer of tensor i that the plan names, else -1. */
+static pydnet_status parse_plan(const pydnet_model *m, const char *plan, const pyd_tensor *list,
+                                size_t count, int32_t *chosen, pydnet_error *error) {
+    for (size_t i = 0; i < count; i++) {
+        chosen[i] = -1;
+    }
+    if (plan == NULL) {
+        return PYDNET_OK;
+    }
+    size_t length = 0;
+    while (length < PYDNET_PLAN_SIZE && plan[length] != '\0') {
+        length++;
+    }
+    if (length >= PYDNET_PLAN_SIZE) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                             "the plan is longer than %d bytes; give one that "
+                             "pydnet_measure_plan or pydnet_get_plan wrote",
+                             PYDNET_PLAN_SIZE - 1);
+    }
+    const char *at = plan;
+    while (*at != '\0') {
+        const char *end = strchr(at, ',');
+        const size_t entry = end != NULL ? (size_t)(end - at) : strlen(at);
+        const char *equals = memchr(at, '=', entry);
+        const size_t name_length = equals != NULL ? (size_t)(equals - at) : 0;
+        const char *value = equals != NULL ? equals + 1 : "";
+        const size_t value_length = equals != NULL ? entry - name_length - 1 : 0;
+        if (equals == NULL || name_length == 0 || name_length >= 32) {
+            return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                                 "plan entry '%.*s' is not name=algorithm (e.g. "
+                                 "L1.estimator.disp3=winograd6)",
+                                 (int)(entry < 64 ? entry : 64), at);
+        }
+        int32_t algorithm = -1;
+        static const pyd_conv_algorithm algorithms[] = {PYD_CONV_ALGORITHM_IM2COL,
+                                                        PYD_CONV_ALGORITHM_WINOGRAD_F4,
+                                                        PYD_CONV_ALGORITHM_WINOGRAD_F6};
+        for (size_t a = 0; a < 3; a++) {
+            const char *n = algorithm_name(algorithms[a]);
+            if (value_length == strlen(n) && memcmp(value, n, value_length) == 0) {
+                algorithm = (int32_t)algorithms[a];
+            }
+        }
+        if (algorithm < 0) {
+            return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                                 "plan entry '%.*s': the algorithm must be im2col, winograd4 or "
+                                 "winograd6",
+                                 (int)(entry < 64 ? entry : 64), at);
+        }
+        size_t found = count;
+        for (size_t i = 0; i < count && found == count; i++) {
+            if (list[i].kind == PYD_TENSOR_CONV_WEIGHT) {
+                char name[32];
+                pyd_conv_layer_name(m, list[i].conv, name, sizeof name);
+                if (strlen(name) == name_length && memcmp(name, at, name_length) == 0) {
+                    found = i;
+                }
+            }
+        }
+        if (found == count) {
+            return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                                 "plan entry '%.*s': this model has no 3x3 convolution layer "
+                                 "'%.*s' (pydnet_get_plan lists them)",
+                                 (int)(entry < 64 ? entry : 64), at, (int)name_length, at);
+        }
+        if (chosen[found] >= 0) {
+            return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                                 "plan names layer '%.*s' twice", (int)name_length, at);
+        }
+        if (list[found].conv->stride != 1 && algorithm != PYD_CONV_ALGORITHM_IM2COL) {
+            return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                                 "plan entry '%.*s': a stride-2 layer runs im2col only",
+                                 (int)(entry < 64 ? entry : 64), at);
+        }
+        chosen[found] = algorithm;
+        at += entry;
+        if (*at == ',') {
+            at++;
+            if (*at == '\0') {
+                return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                                     "the plan ends in a comma");
+            }
+        }
+    }
+    return PYDNET_OK;
+}
+
 /* Floats a packed layer takes in the arena, rounded up to keep each layer 64-byte aligned. */
 static size_t align_floats(size_t n) {
     const size_t per_line = PYD_ALIGNMENT / sizeof(float);
@@ -58,7 +202,12 @@ static void read_values(const pyd_tensor *t, float *dst) {
 
 /* Every layer is a weight tensor and its bias, adjacent in the list. */
 pydnet_status pyd_prepack(pydnet_model *m, const pyd_tensor *list, size_t count,
-                          pydnet_error *error) {
+                          const char *plan, pydnet_error *error) {
+    int32_t chosen[PYD_MAX_TENSORS];
+    const pydnet_status parsed = parse_plan(m, plan, list, count, chosen, error);
+    if (parsed != PYDNET_OK) {
+        return parsed;
+    }
     uint64_t arena_floats = 0; /* 64-bit, checked below: a 32-bit target must not wrap */
     size_t scratch_floats = 0;
     for (size_t i = 0; i + 1 < count; i += 2) {
@@ -66,7 +215,8 @@ pydnet_status pyd_prepack(pydnet_model *m, const pyd_tensor *list, size_t count,
         if (w->kind == PYD_TENSOR_CONV_WEIGHT) {
             pyd_conv_layer *c = w->conv;
             c->ukernel = pyd_select_gemm(m->isa, c->out_channels);
-            c->algorithm = choose_algorithm(m, c);
+            c->algorithm =
+                chosen[i] >= 0 ? (pyd_conv_algorithm)chosen[i] : choose_algorithm(m, c);
             c->winograd = c->algorithm != PYD_CONV_ALGORITHM_IM2COL
                               ? pyd_select_winograd(c->ukernel->isa, (int32_t)c->algorithm)
                               : NULL;

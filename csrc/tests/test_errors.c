@@ -478,6 +478,84 @@ static void test_load_arguments(void) {
     free(s.data);
 }
 
+/* Plans: every malformed one is refused with a message and no model; a plan from
+ * pydnet_get_plan or pydnet_measure_plan loads and round-trips. */
+static void test_plans(void) {
+    sample s = make_sample("tiny1");
+    if (s.data == NULL) {
+        return;
+    }
+    static const struct {
+        const char *plan, *keyword;
+    } bad[] = {
+        {"pyramid.conv1b", "name=algorithm"},
+        {"=im2col", "name=algorithm"},
+        {",", "name=algorithm"},
+        {"pyramid.conv1b=", "im2col, winograd4 or winograd6"},
+        {"pyramid.conv1b=winograd5", "im2col, winograd4 or winograd6"},
+        {"pyramid.conv9b=im2col", "no 3x3 convolution layer"},
+        {"pyramid.conv1a=winograd6", "stride-2"},
+        {"pyramid.conv1b=im2col,pyramid.conv1b=winograd4", "twice"},
+        {"pyramid.conv1b=im2col,", "comma"},
+    };
+    pydnet_options options;
+    pydnet_error error;
+    pydnet_model *model = NULL;
+    for (size_t i = 0; i < sizeof bad / sizeof bad[0]; i++) {
+        pydnet_options_init(&options);
+        options.plan = bad[i].plan;
+        model = (pydnet_model *)(uintptr_t)0x1;
+        CHECK_STATUS(pydnet_load_from_memory(s.data, s.size, &options, &model, &error), &error,
+                     PYDNET_ERROR_INVALID_ARGUMENT, bad[i].keyword);
+        CHECK(model == NULL);
+    }
+    /* Unterminated within PYDNET_PLAN_SIZE: refused without reading past it. */
+    char *endless = malloc(PYDNET_PLAN_SIZE);
+    if (CHECK(endless != NULL)) {
+        memset(endless, 'a', PYDNET_PLAN_SIZE);
+        pydnet_options_init(&options);
+        options.plan = endless;
+        CHECK_STATUS(pydnet_load_from_memory(s.data, s.size, &options, &model, &error), &error,
+                     PYDNET_ERROR_INVALID_ARGUMENT, "longer than");
+        free(endless);
+    }
+    /* Measured, then loaded and read back. */
+    char plan[PYDNET_PLAN_SIZE], back[PYDNET_PLAN_SIZE];
+    pydnet_options_init(&options);
+    options.threads = 2;
+    CHECK_STATUS(pydnet_measure_plan(s.data, s.size, &options, 0, 0, 0, plan, sizeof plan,
+                                     &error),
+                 &error, PYDNET_ERROR_INVALID_ARGUMENT, "rounds");
+    CHECK_STATUS(pydnet_measure_plan(s.data, s.size, &options, 0, 0, 1, plan, 16, &error),
+                 &error, PYDNET_ERROR_INVALID_ARGUMENT, "PYDNET_PLAN_SIZE");
+    CHECK_STATUS(pydnet_measure_plan(s.data, s.size / 2, &options, 0, 0, 1, plan, sizeof plan,
+                                     &error),
+                 &error, PYDNET_ERROR_TRUNCATED, NULL);
+    CHECK(plan[0] == '\0');
+    CHECK_OK(pydnet_measure_plan(s.data, s.size, &options, 0, 0, 1, plan, sizeof plan, &error),
+             &error);
+    CHECK_MSG(strstr(plan, "pyramid.conv1b=") != NULL && strstr(plan, "conv1a") == NULL,
+              "measured plan '%s'", plan);
+    options.plan = plan;
+    CHECK_OK(pydnet_load_from_memory(s.data, s.size, &options, &model, &error), &error);
+    if (model != NULL) {
+        const size_t length = pydnet_get_plan(model, back, sizeof back);
+        CHECK(length == strlen(back) && length > strlen(plan));
+        /* every measured entry is in the model's plan, which also lists the stride-2 layers */
+        char copy[PYDNET_PLAN_SIZE];
+        snprintf(copy, sizeof copy, "%s", plan);
+        for (char *entry = strtok(copy, ","); entry != NULL; entry = strtok(NULL, ",")) {
+            CHECK_MSG(strstr(back, entry) != NULL, "'%s' not in '%s'", entry, back);
+        }
+        CHECK(pydnet_get_plan(model, NULL, 0) == length);
+        char tiny[4] = "xyz";
+        CHECK(pydnet_get_plan(model, tiny, sizeof tiny) == length && strlen(tiny) == 3);
+        pydnet_free(model);
+    }
+    CHECK(pydnet_get_plan(NULL, back, sizeof back) == 0 && back[0] == '\0');
+    free(s.data);
+}
+
 static void test_small_functions(void) {
     const pydnet_status all[] = {
         PYDNET_OK, PYDNET_ERROR_INVALID_ARGUMENT, PYDNET_ERROR_UNSUPPORTED,
@@ -773,6 +851,7 @@ const test_case error_tests[] = {
     {"bad_files", test_bad_files},
     {"io", test_io_errors},
     {"load_arguments", test_load_arguments},
+    {"plans", test_plans},
     {"small_functions", test_small_functions},
     {"infer_arguments", test_infer_arguments},
     {"frame_arguments", test_frame_arguments},

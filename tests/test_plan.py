@@ -1,0 +1,276 @@
+"""Per-layer plans: pydnet_options.plan, pydnet_get_plan, pydnet_measure_plan and the plan cache
+of load(plan="measure"). Every plan must compute the network: mixed plans are checked against
+the float64 reference with the tolerances of test_model.py."""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pytest
+
+import pydnet_engine
+from conftest import SMALL, model_bytes, random_input
+from pydnet_engine import plans
+from pydnet_engine._pydnet import ffi, lib
+from pydnet_engine.weights import encode_weights, random_state
+
+ALGORITHMS = {"im2col": "im2col", "winograd4": "winograd F4", "winograd6": "winograd F6"}
+
+
+def small_bytes() -> bytes:
+    return encode_weights(random_state(SMALL, seed=3), SMALL)
+
+
+def parse(plan: str) -> dict[str, str]:
+    entries = [e.split("=") for e in plan.split(",")]
+    assert all(len(e) == 2 for e in entries), plan
+    return dict(entries)
+
+
+def profiled_algorithms(model, size=(256, 512)) -> dict[str, str]:
+    """Each conv row's algorithm as the profile (the forward pass itself) reports it."""
+    x = random_input(*size, seed=1)
+    rows = model.profile(x, level=1, repeats=1)["layers"]
+    out = {}
+    for r in rows:
+        for name, shown in ALGORITHMS.items():
+            if r["kernel"].startswith(shown + " ") or r["kernel"] == shown:
+                out[r["name"]] = name
+    return out
+
+
+@pytest.mark.parametrize("conv", ["auto", "im2col", "winograd4", "winograd6"])
+def test_plan_names_every_conv_layer_as_the_pass_runs_it(conv):
+    model = pydnet_engine.load_bytes(model_bytes(), threads=2, conv=conv)
+    plan = parse(model.plan)
+    # 6 levels: 12 encoder layers and 4 decoder layers a level.
+    assert len(plan) == 12 + 24
+    assert plan == profiled_algorithms(model)
+    stride2 = {f"pyramid.conv{i}a" for i in range(1, 7)}
+    assert {plan[n] for n in stride2} == {"im2col"}
+    if conv != "auto":
+        want = "im2col" if conv == "im2col" else conv
+        assert {v for k, v in plan.items() if k not in stride2} == {want}
+
+
+def test_a_plan_round_trips():
+    auto = pydnet_engine.load_bytes(model_bytes(), threads=2)
+    again = pydnet_engine.load_bytes(model_bytes(), threads=2, conv="im2col", plan=auto.plan)
+    assert again.plan == auto.plan
+    x = random_input(256, 512, seed=2)
+    for level in (1, 3):
+        np.testing.assert_array_equal(again.run_network(x, level), auto.run_network(x, level))
+
+
+# Each fused group mixes algorithms: F(4,3) beside F(6,3) makes 12-row bands, im2col beside
+# Winograd a band of any height; unlisted layers follow conv.
+MIXED = (
+    "pyramid.conv1b=winograd4,pyramid.conv2b=winograd6,pyramid.conv3b=im2col,"
+    "L1.estimator.disp3=winograd4,L1.estimator.disp4=winograd6,L1.estimator.disp5=im2col,"
+    "L1.estimator.disp6=winograd4,L2.estimator.disp3=winograd6,L2.estimator.disp4=im2col,"
+    "L3.estimator.disp4=winograd6,L6.estimator.disp3=winograd4"
+)
+
+
+@pytest.mark.parametrize("size", [(256, 512), (320, 640)])
+@pytest.mark.parametrize("padding,resize", [("torch", "half_pixel"), ("tf_same", "tf_legacy")])
+def test_mixed_plan_matches_reference(padding, resize, size):
+    torch = pytest.importorskip("torch")
+    from pydnet_engine import torch_reference as ref
+
+    model = pydnet_engine.load_bytes(
+        model_bytes(padding, resize), threads=2, conv="im2col", plan=MIXED
+    )
+    ran = profiled_algorithms(model, size)
+    for name, algorithm in parse(MIXED).items():
+        assert ran[name] == algorithm, name
+    assert ran["L4.estimator.disp3"] == "im2col"  # not in the plan: conv
+    net = ref.load_weights_bytes(model_bytes(padding, resize)).double()
+    x = random_input(*size, seed=4)
+    t = torch.from_numpy(x.astype(np.float64)).permute(2, 0, 1)[None]
+    for level in (1, 2, 4):
+        with torch.no_grad():
+            want = ref.resize_bilinear(net(t, level=level), size, resize)[0, 0].numpy()
+        got = model.run_network(x, level)
+        err = np.abs(got - want).max()
+        assert err <= 1e-4, f"level {level}: max abs error {err:.3g}"  # test_model's Winograd
+        assert want.std() > 1e-3
+
+
+@pytest.mark.parametrize(
+    "plan,message",
+    [
+        ("", None),  # empty: every layer follows conv
+        ("L1.estimator.disp3", "is not name=algorithm"),
+        ("=im2col", "is not name=algorithm"),
+        ("L1.estimator.disp3=fft", "must be im2col, winograd4 or winograd6"),
+        ("L1.estimator.disp3=winograd6=im2col", "must be im2col, winograd4 or winograd6"),
+        ("L1.estimator.disp3=Winograd6", "must be im2col, winograd4 or winograd6"),
+        ("L7.estimator.disp3=im2col", "has no 3x3 convolution layer 'L7.estimator.disp3'"),
+        ("L1.upsampler=im2col", "has no 3x3 convolution layer"),
+        (" L1.estimator.disp3=im2col", "has no 3x3 convolution layer"),
+        ("pyramid.conv1a=winograd4", "a stride-2 layer runs im2col only"),
+        ("L1.estimator.disp3=im2col,L1.estimator.disp3=im2col", "names layer"),
+        ("L1.estimator.disp3=im2col,", "ends in a comma"),
+        ("L1.estimator.disp3=im2col,,L1.estimator.disp4=im2col", "is not name=algorithm"),
+        ("x" * 40 + "=im2col", "is not name=algorithm"),
+        ("L1.disparity=im2col", "has no 3x3 convolution layer"),  # a sigmoid head: no conv
+    ],
+)
+def test_bad_plans_are_refused(plan, message):
+    if message is None:
+        model = pydnet_engine.load_bytes(model_bytes(), threads=1, plan=plan)
+        assert model.plan == pydnet_engine.load_bytes(model_bytes(), threads=1).plan
+        return
+    with pytest.raises(pydnet_engine.InvalidInputError, match=re.escape(message)) as e:
+        pydnet_engine.load_bytes(model_bytes(), threads=1, plan=plan)
+    assert e.value.status == "PYDNET_ERROR_INVALID_ARGUMENT"
+
+
+@pytest.mark.parametrize(
+    "plan,message",
+    [
+        (3, "plan must be a str"),
+        (b"L1.estimator.disp3=im2col", "plan must be a str"),
+        ("L1.estimator.disp3=im2col\u00e9", "is not ASCII"),
+        ("L1.estimator.disp3=im2col\0", "no NUL"),
+        ("L1.estimator.disp3=im2col," * 100, "under 2048 characters"),
+    ],
+)
+def test_bad_plan_arguments_are_refused_in_python(plan, message):
+    with pytest.raises(pydnet_engine.InvalidInputError, match=re.escape(message)):
+        pydnet_engine.load_bytes(model_bytes(), threads=1, plan=plan)
+
+
+def test_c_library_refuses_an_overlong_plan_itself():
+    """A plan of PYDNET_PLAN_SIZE bytes or more, unterminated within that, is refused without
+    reading past it."""
+    data = model_bytes()
+    options = ffi.new("pydnet_options *")
+    lib.pydnet_options_init(options)
+    text = ffi.new("char[]", b"L1.estimator.disp3=im2col," * 200)
+    options.plan = text
+    out = ffi.new("pydnet_model **")
+    error = ffi.new("pydnet_error *")
+    status = lib.pydnet_load_from_memory(data, len(data), options, out, error)
+    assert status == lib.PYDNET_ERROR_INVALID_ARGUMENT and out[0] == ffi.NULL
+    assert b"longer than 2047 bytes" in ffi.string(error.message)
+
+
+def test_get_plan_truncates_and_reports_the_length():
+    model = pydnet_engine.load_bytes(model_bytes(), threads=1)
+    whole = model.plan
+    small = ffi.new("char[]", 10)
+    assert lib.pydnet_get_plan(model._handle, small, 10) == len(whole)
+    assert ffi.string(small).decode() == whole[:9]
+    assert lib.pydnet_get_plan(model._handle, ffi.NULL, 0) == len(whole)
+    assert lib.pydnet_get_plan(ffi.NULL, small, 10) == 0 and ffi.string(small) == b""
+
+
+def measure(data: bytes, rounds: int = 1, plan_size: int | None = None, **options):
+    opts = ffi.new("pydnet_options *")
+    lib.pydnet_options_init(opts)
+    opts.threads = options.get("threads", 1)
+    size = lib.PYDNET_PLAN_SIZE if plan_size is None else plan_size
+    plan = ffi.new("char[]", max(size, 1))
+    error = ffi.new("pydnet_error *")
+    h, w = options.get("size", (0, 0))
+    status = lib.pydnet_measure_plan(data, len(data), opts, h, w, rounds, plan, size, error)
+    return status, ffi.string(plan).decode(), ffi.string(error.message).decode()
+
+
+def test_measured_plan_is_a_valid_plan_of_every_stride1_layer():
+    data = small_bytes()
+    status, plan, _ = measure(data, rounds=2, threads=2)
+    assert status == lib.PYDNET_OK
+    entries = parse(plan)
+    # SMALL: 2 levels, conv{1,2}b and 4 decoder layers a level; stride-2 layers are not listed.
+    assert set(entries) == {"pyramid.conv1b", "pyramid.conv2b"} | {
+        f"L{k}.estimator.disp{j}" for k in (1, 2) for j in range(3, 7)
+    }
+    assert set(entries.values()) <= set(ALGORITHMS)
+    model = pydnet_engine.load_bytes(data, threads=2, plan=plan)
+    assert {k: v for k, v in parse(model.plan).items() if k in entries} == entries
+    # ... and runs the same network as the im2col path, within the Winograd bound.
+    x = random_input(32, 64, seed=6)
+    want = pydnet_engine.load_bytes(data, threads=1, conv="im2col").run_network(x, 1)
+    assert np.abs(model.run_network(x, 1) - want).max() <= 1e-4
+
+
+@pytest.mark.parametrize(
+    "kwargs,status,message",
+    [
+        ({"rounds": 0}, "INVALID_ARGUMENT", "rounds is 0"),
+        ({"rounds": 101}, "INVALID_ARGUMENT", "rounds is 101"),
+        ({"plan_size": 100}, "INVALID_ARGUMENT", "at least PYDNET_PLAN_SIZE"),
+        ({"size": (30, 64)}, "INVALID_ARGUMENT", "network input size 30x64"),
+        ({"size": (-4, 64)}, "INVALID_ARGUMENT", "network input size -4x64"),
+        ({"data": b"not a weights file"}, "TRUNCATED", ""),
+        ({"data": "flipped"}, "CHECKSUM", ""),
+    ],
+)
+def test_measure_refuses_bad_arguments(kwargs, status, message):
+    data = kwargs.pop("data", small_bytes())
+    if data == "flipped":  # one byte of a tensor changed: the file's checksum catches it
+        damaged = bytearray(small_bytes())
+        damaged[len(damaged) // 2] ^= 0x40
+        data = bytes(damaged)
+    got, plan, text = measure(data, **kwargs)
+    assert ffi.string(lib.pydnet_status_string(got)).decode() == f"PYDNET_ERROR_{status}"
+    assert message in text and plan == ""
+
+
+def test_load_measure_caches_the_plan(tmp_path, monkeypatch):
+    monkeypatch.setenv("PYDNET_CACHE", str(tmp_path))
+    path = tmp_path / "small.bin"
+    path.write_bytes(small_bytes())
+    calls = []
+    real = plans.measure_plan
+
+    def counting(*args, **kwargs):
+        calls.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(pydnet_engine.model, "measure_plan", counting)
+    first = pydnet_engine.load(path, threads=2, plan="measure")
+    cached = list((tmp_path / "plans").iterdir())
+    assert len(calls) == 1 and len(cached) == 1
+    assert set(parse(cached[0].read_text().strip()).items()) <= set(parse(first.plan).items())
+    second = pydnet_engine.load_bytes(path.read_bytes(), threads=2, plan="measure")
+    assert len(calls) == 1 and second.plan == first.plan
+    # Another thread count, ISA or model is another entry.
+    pydnet_engine.load(path, threads=1, plan="measure")
+    assert len(calls) == 2 and len(list((tmp_path / "plans").iterdir())) == 2
+    # A damaged entry is measured again and replaced.
+    cached[0].write_bytes(b"\xff\xfegarbage")
+    pydnet_engine.load(path, threads=2, plan="measure")
+    assert len(calls) == 3
+    assert set(parse(cached[0].read_text().strip())) <= set(parse(first.plan))
+    cached[0].write_text("L9.estimator.disp3=im2col\n")
+    pydnet_engine.load(path, threads=2, plan="measure")
+    assert len(calls) == 4
+
+
+def test_load_measure_without_a_writable_cache(tmp_path, monkeypatch):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv("PYDNET_CACHE", str(blocker))
+    model = pydnet_engine.load_bytes(small_bytes(), threads=1, plan="measure")
+    assert parse(model.plan)
+    assert blocker.read_text() == "not a folder"
+
+
+def test_load_measure_refuses_bad_input_before_measuring(tmp_path, monkeypatch):
+    monkeypatch.setenv("PYDNET_CACHE", str(tmp_path))
+    monkeypatch.setattr(pydnet_engine.model, "measure_plan", lambda *a, **k: pytest.fail("ran"))
+    with pytest.raises(pydnet_engine.InvalidInputError, match="threads"):
+        pydnet_engine.load_bytes(small_bytes(), threads=-1, plan="measure")
+    with pytest.raises(pydnet_engine.WeightsIOError, match="cannot read weights file"):
+        pydnet_engine.load(tmp_path / "missing.bin", plan="measure")
+
+
+def test_cpu_identity_names_this_cpu():
+    identity = plans.cpu_identity()
+    assert identity.split("; ")[0] == __import__("platform").machine()
+    assert len(identity) > len(__import__("platform").machine())
