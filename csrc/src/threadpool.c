@@ -82,6 +82,15 @@
  * one inference, short enough to give up a core quickly on a busy machine. */
 #define SPIN_NS 50000u
 
+/* A busy machine (more runnable threads than cores): when the caller, out of items, waits for a
+ * straggler much longer than its own items took (a worker the OS descheduled while it held an
+ * item), the next jobs of the pool run on the caller alone for SOLO_NS, after which a job tries
+ * the workers again. A straggler costs a whole time slice (milliseconds) at every layer, which
+ * made two threads slower than one beside one busy process per core; one thread is never slower
+ * than that. Idle, a wait lasts at most about one item, so the fallback does not trigger. */
+#define STRAGGLER_NS 1000000u
+#define SOLO_NS 200000000u
+
 /* Keeps the words that every thread writes on cache lines of their own. */
 #define CACHE_LINE 64
 
@@ -116,6 +125,7 @@ struct crew {
 
 struct pyd_threadpool {
     _Atomic int owner;      /* 0, or the pid of the process whose thread is running a job */
+    _Atomic uint64_t solo_until;    /* now_ns() until which jobs run on the caller alone */
     uint32_t threads;
     /* Replaced only by the lock's holder. Atomic because a fork may copy the pool at any point of
      * a replacement, and the child must then see either no crew or a complete one. */
@@ -218,14 +228,15 @@ static void await_done(crew *c, uint32_t items) {
 /* ---------------------------------------------------------------- running items */
 
 /* Claims and runs items of the job whose claim word was `claim` until none is left or the job is
- * no longer current (race 1). */
-static void run_items(crew *c, uint64_t claim, pyd_task_fn fn, void *context, uint32_t items,
-                      uint32_t thread) {
+ * no longer current (race 1); returns how many it ran. */
+static uint32_t run_items(crew *c, uint64_t claim, pyd_task_fn fn, void *context, uint32_t items,
+                          uint32_t thread) {
     const uint32_t generation = (uint32_t)(claim >> 32);
+    uint32_t ran = 0;
     for (;;) {
         const uint32_t remaining = (uint32_t)claim;
         if ((uint32_t)(claim >> 32) != generation || remaining == 0) {
-            return;
+            return ran;
         }
         /* acquire: the item sees what the caller wrote before publishing the job */
         if (!atomic_compare_exchange_weak_explicit(&c->claim, &claim, claim - 1,
@@ -233,6 +244,7 @@ static void run_items(crew *c, uint64_t claim, pyd_task_fn fn, void *context, ui
             continue; /* `claim` now holds the current word */
         }
         fn(context, thread, items - remaining);
+        ran++;
         /* seq_cst: the increment, then the read of the flag (race 3) */
         if (atomic_fetch_add(&c->done, 1) + 1 == items && atomic_load(&c->caller_asleep)) {
             wake_all(c, &c->done);
@@ -332,6 +344,7 @@ pyd_threadpool *pyd_threadpool_create(uint32_t threads) {
         return NULL;
     }
     atomic_init(&pool->owner, 0);
+    atomic_init(&pool->solo_until, 0);
     pool->threads = threads > 0 ? threads : 1;
     crew *c = NULL;
     if (pool->threads > 1) {
@@ -403,8 +416,11 @@ void pyd_threadpool_parallelize(pyd_threadpool *pool, pyd_task_fn fn, void *cont
         free(c);
         c = crew_create(pool->threads - 1, self);
         atomic_store(&pool->crew, c);
+        atomic_store_explicit(&pool->solo_until, 0, memory_order_relaxed); /* a new process */
     }
-    if (c == NULL || c->workers == 0) {
+    const uint64_t start = c != NULL && c->workers > 0 ? now_ns() : 0;
+    if (c == NULL || c->workers == 0 ||
+        start < atomic_load_explicit(&pool->solo_until, memory_order_relaxed)) {
         run_alone(fn, context, items);
     } else {
         const uint32_t generation = atomic_load_explicit(&c->epoch, memory_order_relaxed) + 1;
@@ -418,8 +434,13 @@ void pyd_threadpool_parallelize(pyd_threadpool *pool, pyd_task_fn fn, void *cont
         if (atomic_load(&c->sleepers) > 0) {
             wake_all(c, &c->epoch);
         }
-        run_items(c, claim, fn, context, (uint32_t)items, 0);
+        const uint32_t mine = run_items(c, claim, fn, context, (uint32_t)items, 0);
+        const uint64_t out_of_items = now_ns();
         await_done(c, (uint32_t)items);
+        const uint64_t end = now_ns(), waited = end - out_of_items;
+        if (mine > 0 && waited > STRAGGLER_NS && waited > 3 * ((out_of_items - start) / mine)) {
+            atomic_store_explicit(&pool->solo_until, end + SOLO_NS, memory_order_relaxed);
+        }
     }
     atomic_store_explicit(&pool->owner, 0, memory_order_release);
 }

@@ -4,8 +4,9 @@
  * as an item run while its job is inactive, or twice); concurrent and nested callers; every
  * thread really running (a rendezvous that only completes when all of them hold an item at
  * once); fork after a job and during one, in the child and a grandchild, each child reaped with
- * a timeout so that a hang fails instead of blocking; and pthread_create failures, injected
- * through the link (-Wl,--wrap=pthread_create, see the Makefile), at creation and in a child.
+ * a timeout so that a hang fails instead of blocking; pthread_create failures, injected
+ * through the link (-Wl,--wrap=pthread_create, see the Makefile), at creation and in a child;
+ * and the busy-machine fallback to the caller alone after a straggler.
  *
  * Neither ThreadSanitizer nor qemu-user 7.2 supports threads created in the child of a
  * multi-threaded fork, so there the fork tests are skipped (fork_unsupported); they run in the
@@ -515,6 +516,61 @@ static void test_pthread_create_failure(void) {
     }
 }
 
+/* A job whose item on a worker sleeps (a worker the OS descheduled while it held an item): the
+ * caller, out of items, waits for it, and the pool runs its next jobs on the caller alone for a
+ * while (threadpool.c, SOLO_NS), then on every thread again. */
+typedef struct straggler_job {
+    _Atomic int worker_started;
+    _Atomic uint32_t on_worker;
+} straggler_job;
+
+static void straggler_item(void *context, uint32_t thread, size_t item) {
+    (void)item;
+    straggler_job *j = context;
+    if (thread != 0) {
+        atomic_store(&j->worker_started, 1);
+        const struct timespec pause = {0, 100 * 1000 * 1000};
+        nanosleep(&pause, NULL);
+        return;
+    }
+    /* The caller's item waits (bounded) for a worker to hold the other one. */
+    const double deadline = now_seconds() + WAIT_SECONDS;
+    while (!atomic_load(&j->worker_started) && now_seconds() < deadline) {
+        sched_yield();
+    }
+}
+
+static void where_item(void *context, uint32_t thread, size_t item) {
+    (void)item;
+    straggler_job *j = context;
+    if (thread != 0) {
+        atomic_fetch_add(&j->on_worker, 1);
+    }
+    /* 100 us of work, time for an idle worker to wake and take some */
+    const double end = now_seconds() + 1e-4;
+    while (now_seconds() < end) {
+    }
+}
+
+static void test_busy_machine_falls_back_to_the_caller(void) {
+    pyd_threadpool *pool = pyd_threadpool_create(2);
+    if (!CHECK(pool != NULL)) {
+        return;
+    }
+    straggler_job j = {0, 0};
+    pyd_threadpool_parallelize(pool, straggler_item, &j, 2);
+    CHECK(atomic_load(&j.worker_started));
+    /* Right after: every item on the caller. */
+    pyd_threadpool_parallelize(pool, where_item, &j, 64);
+    CHECK_MSG(atomic_load(&j.on_worker) == 0, "%u of 64 items ran on a worker",
+              (unsigned)atomic_load(&j.on_worker));
+    /* Later, every thread again (a rendezvous needs both). */
+    const struct timespec later = {0, 300 * 1000 * 1000};
+    nanosleep(&later, NULL);
+    CHECK(run_meet(pool, 2, "after the fallback") == 0);
+    pyd_threadpool_destroy(pool);
+}
+
 const test_case threadpool_tests[] = {
     {"every_item_once", test_every_item_once},
     {"all_threads_run", test_all_threads_run},
@@ -523,5 +579,6 @@ const test_case threadpool_tests[] = {
     {"fork_after_job", test_fork_after_job},
     {"fork_during_job", test_fork_during_job},
     {"pthread_create_failure", test_pthread_create_failure},
+    {"busy_machine_falls_back_to_the_caller", test_busy_machine_falls_back_to_the_caller},
     {NULL, NULL},
 };
