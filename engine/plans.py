@@ -1,5 +1,5 @@
 """The plan of this machine: which algorithm runs each layer fastest on this CPU, measured once
-by the C library (pydnet_measure_plan, about a second) and cached.
+by the C library (pydnet_measure_plan, a few seconds) and cached.
 
 A plan is a string of ``name=algorithm`` entries (see pydnet_options.plan in pydnet.h). The
 cache holds one small text file a (weights, CPU, ISA, thread count, network size, library

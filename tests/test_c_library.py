@@ -174,6 +174,9 @@ def test_cli_measured_plan(c_build: Path, pydnet_weights: Path, astronaut_ppm, t
     lines = [ln for ln in result.stdout.splitlines() if ln.startswith("pydnet: plan: ")]
     assert len(lines) == 1
     plan = lines[0].removeprefix("pydnet: plan: ")
+    # the level-1 decoder, band-fused at 256x512, gets a measured band (4 to 32 of 128 rows)
+    bands = [e for e in plan.split(",") if e.startswith("L1.estimator=rows")]
+    assert len(bands) == 1 and 4 <= int(bands[0].removeprefix("L1.estimator=rows")) <= 32, plan
     measured = read_pfm(pfm)
     assert _run([*base, "--plan", plan, "-q"]).returncode == 0
     np.testing.assert_array_equal(read_pfm(pfm), measured)

@@ -107,7 +107,19 @@ def test_mixed_plan_matches_reference(padding, resize, size):
         ("L1.estimator.disp3=fft", "must be im2col, winograd4 or winograd6"),
         ("L1.estimator.disp3=winograd6=im2col", "must be im2col, winograd4 or winograd6"),
         ("L1.estimator.disp3=Winograd6", "must be im2col, winograd4 or winograd6"),
-        ("L7.estimator.disp3=im2col", "has no 3x3 convolution layer 'L7.estimator.disp3'"),
+        ("L7.estimator.disp3=im2col", "no 3x3 convolution layer or chain 'L7.estimator.disp3'"),
+        ("L7.estimator=whole", "no 3x3 convolution layer or chain 'L7.estimator'"),
+        ("L0.estimator=whole", "no 3x3 convolution layer or chain"),
+        ("L01.estimator=whole", "no 3x3 convolution layer or chain"),
+        ("pyramid.conv+1=rows6", "no 3x3 convolution layer or chain"),
+        ("L1.estimator=rows0", "a chain's band is whole or rows<n>"),
+        ("L1.estimator=rows06", "a chain's band is whole or rows<n>"),
+        ("L1.estimator=rows", "a chain's band is whole or rows<n>"),
+        ("L1.estimator=rows99999", "a chain's band is whole or rows<n>"),
+        ("L1.estimator=rows-6", "a chain's band is whole or rows<n>"),
+        ("L1.estimator=im2col", "a chain's band is whole or rows<n>"),
+        ("pyramid.conv1=Whole", "a chain's band is whole or rows<n>"),
+        ("L1.estimator=whole,L1.estimator=rows6", "names chain 'L1.estimator' twice"),
         ("L1.upsampler=im2col", "has no 3x3 convolution layer"),
         (" L1.estimator.disp3=im2col", "has no 3x3 convolution layer"),
         ("pyramid.conv1a=winograd4", "a stride-2 layer runs im2col only"),
@@ -141,6 +153,51 @@ def test_bad_plans_are_refused(plan, message):
 def test_bad_plan_arguments_are_refused_in_python(plan, message):
     with pytest.raises(pydnet_engine.InvalidInputError, match=re.escape(message)):
         pydnet_engine.load_bytes(model_bytes(), threads=1, plan=plan)
+
+
+def band_rows(model, size=(256, 512)) -> dict[str, int]:
+    """The band of every band-fused layer, as the profile reports it (", band N")."""
+    rows = model.profile(random_input(*size, seed=1), level=1, repeats=1)["layers"]
+    return {
+        r["name"]: int(r["kernel"].rsplit(", band ", 1)[1])
+        for r in rows
+        if ", band " in r["kernel"]
+    }
+
+
+def test_plan_sets_the_bands_of_chains():
+    """At 256x512 the rule fuses the level-1 decoder alone (18 rows); a plan sets any chain's
+    band (rounded up to whole tiles of its members) or runs it layer by layer, and the outputs
+    agree within float32 rounding: every band computes the same tiles, but a micro-kernel's
+    partial rows fall on other pixels (1e-6 measured; 1e-5 is test_model's im2col bound against
+    float64, which test_mixed_plan_matches_reference applies to mixed plans)."""
+    default = pydnet_engine.load_bytes(model_bytes(), threads=2)
+    decoder1 = {f"L1.estimator.disp{j}" for j in range(3, 7)}
+    assert band_rows(default) == dict.fromkeys(decoder1, 18)
+    plan = "L1.estimator=rows7,L2.estimator=rows8,pyramid.conv1=rows5,pyramid.conv2=rows3"
+    banded = pydnet_engine.load_bytes(model_bytes(), threads=2, plan=plan)
+    want = dict.fromkeys(decoder1, 12)  # F(6,3): whole 6-row tiles
+    want |= {f"L2.estimator.disp{j}": 8 for j in range(3, 7)}  # F(4,3) at 64x128
+    want |= {"pyramid.conv1a": 6, "pyramid.conv1b": 6}  # conv1b runs F(6,3)
+    want |= {"pyramid.conv2a": 4, "pyramid.conv2b": 4}  # conv2b runs F(4,3)
+    assert parse(default.plan)["pyramid.conv1b"] == "winograd6"
+    assert parse(default.plan)["pyramid.conv2b"] == "winograd4"
+    assert band_rows(banded) == want
+    assert set(plan.split(",")) <= set(banded.plan.split(","))
+    whole = pydnet_engine.load_bytes(model_bytes(), threads=2, plan="L1.estimator=whole")
+    assert band_rows(whole) == {} and "L1.estimator=whole" in whole.plan
+    assert "estimator=" not in default.plan.replace("disp", "")  # the rule's bands: not listed
+    x = random_input(256, 512, seed=3)
+    for level in (1, 2):
+        ref = default.run_network(x, level)
+        np.testing.assert_allclose(banded.run_network(x, level), ref, rtol=0, atol=1e-5)
+        np.testing.assert_allclose(whole.run_network(x, level), ref, rtol=0, atol=1e-5)
+    # A band of the whole map, or more, is the layer-by-layer pass.
+    tall = pydnet_engine.load_bytes(model_bytes(), threads=2, plan="L1.estimator=rows128")
+    assert band_rows(tall) == {}
+    # The caller-buffer size follows the plan: bands need less than whole maps.
+    sizes = [lib.pydnet_workspace_size(m._handle, 1, 0, 0) for m in (banded, default, whole)]
+    assert sizes[0] < sizes[1] < sizes[2]
 
 
 def test_c_library_refuses_an_overlong_plan_itself():

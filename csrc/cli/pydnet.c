@@ -62,7 +62,7 @@ static void usage(FILE *out) {
             "                       maps), im2col (least memory), winograd, winograd4, winograd6\n"
             "      --plan PLAN      per-layer algorithms, as 'measure' prints them (layers it\n"
             "                       does not name follow --conv); 'measure': time every layer\n"
-            "                       with each algorithm on this machine first (about a second),\n"
+            "                       with each algorithm on this machine first (a few seconds),\n"
             "                       print the fastest as a plan to reuse, and run with it\n"
             "      --size HxW       network input size (default: the model's nominal size,\n"
             "                       256x512 for PyD-Net); multiples of 2^num_levels\n"

@@ -144,8 +144,11 @@ typedef struct pydnet_options {
      * "name=algorithm" entries separated by commas, e.g.
      * "pyramid.conv1b=winograd4,L1.estimator.disp3=winograd6", each a 3x3 convolution layer
      * (names as in pydnet_tensor_view) and im2col, winograd4 or winograd6 (stride-2 layers:
-     * im2col only). Listed layers take their algorithm from it, the others from `conv`. Not kept
-     * past the load; a malformed plan fails the load with PYDNET_ERROR_INVALID_ARGUMENT. */
+     * im2col only), or a chain of layers run band-fused ("pyramid.conv<i>", an encoder level's
+     * two layers; "L<k>.estimator", a decoder's four) and its band height, "rows<n>" (rounded up
+     * to whole Winograd tiles) or "whole" (layer by layer: more memory). Listed layers take
+     * their algorithm from it, the others from `conv`; unlisted chains, the library's rule. Not
+     * kept past the load; a malformed plan fails the load with PYDNET_ERROR_INVALID_ARGUMENT. */
     const char *plan;
 } pydnet_options;
 
@@ -221,8 +224,10 @@ PYDNET_API size_t pydnet_get_plan(const pydnet_model *model, char *plan, size_t 
  * and ISA) once for each algorithm, times every layer of level-1 passes on a net_height x
  * net_width input (0, 0: the nominal size) in `rounds` alternating rounds (1..100; each a few
  * passes a model), and writes into `plan` (plan_size bytes, at least PYDNET_PLAN_SIZE) the
- * fastest algorithm of every stride-1 layer that a level-1 pass runs. Load with it in
- * pydnet_options.plan; cache it per model, CPU, ISA and thread count (it takes about a second).
+ * fastest algorithm of every stride-1 layer that a level-1 pass runs; then, with those, times
+ * every chain that the pass runs band-fused with up to four band heights (the rule's among
+ * them) and adds the fastest. Holds the model up to four times meanwhile. Load with it in
+ * pydnet_options.plan; cache it per model, CPU, ISA and thread count (a few seconds).
  * The timings are those of this process's CPU at the time of the call: a busy machine gives a
  * worse plan, never a wrong result (every plan computes the same outputs within rounding). */
 PYDNET_API pydnet_status pydnet_measure_plan(const void *data, size_t size,

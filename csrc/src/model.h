@@ -30,6 +30,8 @@ typedef struct pyd_deconv_layer {
     float *packed;          /* pyd_deconv2x2_pack, in the arena */
 } pyd_deconv_layer;
 
+#define PYD_BAND_WHOLE (-1)
+
 struct pydnet_model {
     pydnet_info info;
     int32_t threads;
@@ -39,6 +41,9 @@ struct pydnet_model {
     pyd_conv_layer decoder[PYDNET_MAX_LEVELS][4];      /* L{k}.estimator.disp3..disp6 */
     pyd_conv_layer head[PYDNET_MAX_LEVELS];            /* L{k}.estimator.head (conv head) */
     pyd_deconv_layer upsampler[PYDNET_MAX_LEVELS];     /* L{k}.upsampler, k >= 2 */
+    /* The band height of the band-fused chains (an encoder level's two layers, a decoder's
+     * four) from the plan: 0 = the rule (plan.c), PYD_BAND_WHOLE = layer by layer, > 0 rows. */
+    int32_t encoder_band[PYDNET_MAX_LEVELS], decoder_band[PYDNET_MAX_LEVELS];
     void *arena;            /* one allocation holding every packed tensor */
     size_t arena_bytes;
     /* The threads of its inferences (NULL for one thread), owned by the model rather than by a

@@ -104,9 +104,10 @@ static double band_utilization(const pyd_conv_layer *const *chain, int32_t count
  * take at most 8 MiB run whole, and so do those whose bands would keep fewer than 75% of the
  * rows busy: at 256x512 the level-2 decoder (6.3 MB) ran 8-13% slower in bands (a handoff to
  * the threads per member and band, on maps that mostly stay in L3 anyway), while the level-1
- * decoder (25 MB) costs 0-2%, for 12 MB less memory. */
+ * decoder (25 MB) costs 0-2%, for 12 MB less memory. `planned`, a band from the model's plan
+ * (model.h), overrides the rule: pydnet_measure_plan measures the band on the machine. */
 static int32_t chain_band(const pyd_conv_layer *const *chain, int32_t count, int32_t h, int32_t w,
-                          uint64_t row_bytes) {
+                          uint64_t row_bytes, int32_t planned) {
     int32_t tile = 1;
     for (int32_t j = 0; j < count; j++) {
         const pyd_conv_layer *c = chain[j];
@@ -115,6 +116,12 @@ static int32_t chain_band(const pyd_conv_layer *const *chain, int32_t count, int
         if (j > 0 && c->stride != 1) {
             return 0; /* a member past the first reads a band buffer: stride 1 only */
         }
+    }
+    if (planned != 0) {
+        /* The plan's band (pydnet_options.plan), in whole tiles; one band of the whole map, or
+         * none, is the layer-by-layer pass. */
+        const int32_t band = planned > 0 ? (planned + tile - 1) / tile * tile : h;
+        return band < h ? band : 0;
     }
     if ((uint64_t)h * row_bytes <= ((uint64_t)8 << 20)) {
         return 0;
@@ -211,7 +218,9 @@ void pyd_make_plan(const pydnet_model *m, int32_t height, int32_t width, int32_t
         at += align_up(pixels * (uint64_t)concat_stride[i] * sizeof(float));
         const pyd_conv_layer *encoder[2] = {&m->encoder[i - 1][0], &m->encoder[i - 1][1]};
         encoder_band[i] =
-            fuse ? chain_band(encoder, 2, h, w, (uint64_t)w * (uint64_t)c * sizeof(float)) : 0;
+            fuse ? chain_band(encoder, 2, h, w, (uint64_t)w * (uint64_t)c * sizeof(float),
+                              m->encoder_band[i - 1])
+                 : 0;
         if (encoder_band[i] == 0) {
             temp_floats[0] = max_size(temp_floats[0], pixels * (uint64_t)c);
         }
@@ -222,7 +231,8 @@ void pyd_make_plan(const pydnet_model *m, int32_t height, int32_t width, int32_t
             const pyd_conv_layer *decoder[4] = {&m->decoder[i - 1][0], &m->decoder[i - 1][1],
                                                 &m->decoder[i - 1][2], &m->decoder[i - 1][3]};
             decoder_band[i] =
-                fuse ? chain_band(decoder, 4, h, w, (uint64_t)w * intermediate * sizeof(float))
+                fuse ? chain_band(decoder, 4, h, w, (uint64_t)w * intermediate * sizeof(float),
+                                  m->decoder_band[i - 1])
                      : 0;
             for (int j = 0; j < 4; j++) {
                 if (decoder_band[i] == 0 || j == 3) {

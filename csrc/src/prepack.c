@@ -88,12 +88,70 @@ size_t pyd_plan_string(const pydnet_model *m, char *plan, size_t size) {
                                algorithm_name(layers[i]->algorithm));
         length += w > 0 ? (size_t)w : 0;
     }
+    /* The bands the plan set: "pyramid.conv1=rows12", "L1.estimator=whole". */
+    for (int32_t k = 0; k < 2 * m->info.num_levels; k++) {
+        const int encoder = k < m->info.num_levels;
+        const int32_t level = encoder ? k + 1 : 2 * m->info.num_levels - k;
+        const int32_t band = encoder ? m->encoder_band[level - 1] : m->decoder_band[level - 1];
+        if (band == 0) {
+            continue;
+        }
+        char name[32], value[16];
+        snprintf(name, sizeof name, encoder ? "pyramid.conv%d" : "L%d.estimator", (int)level);
+        snprintf(value, sizeof value, band > 0 ? "rows%d" : "whole", (int)band);
+        const int w = snprintf(length < size ? plan + length : NULL,
+                               length < size ? size - length : 0, "%s%s=%s",
+                               length > 0 ? "," : "", name, value);
+        length += w > 0 ? (size_t)w : 0;
+    }
     return length;
 }
 
+/* The level of `name` if it is `prefix` then a level 1..levels then `suffix` (no sign, no
+ * leading zero), else 0. */
+static int32_t named_level(const char *name, size_t length, const char *prefix,
+                           const char *suffix, int32_t levels) {
+    const size_t p = strlen(prefix), q = strlen(suffix);
+    if (length != p + 1 + q || memcmp(name, prefix, p) != 0 ||
+        memcmp(name + p + 1, suffix, q) != 0 || name[p] < '1' || name[p] > '9') {
+        return 0;
+    }
+    const int32_t level = name[p] - '0';
+    return level <= levels ? level : 0;
+}
+
+/* A chain of the plan: "pyramid.conv<i>" (an encoder level) or "L<k>.estimator" (a decoder) of
+ * this model, whose band is "whole" or "rows<n>". Returns 1 if `name` is a chain, with *band its
+ * field in the model and *rows the value (-2 for a bad one), else 0. */
+static int chain_entry(pydnet_model *m, const char *name, size_t name_length, const char *value,
+                       size_t value_length, int32_t **band, int32_t *rows) {
+    const int32_t levels = m->info.num_levels;
+    int32_t level = named_level(name, name_length, "pyramid.conv", "", levels);
+    if (level > 0) {
+        *band = &m->encoder_band[level - 1];
+    } else if ((level = named_level(name, name_length, "L", ".estimator", levels)) > 0) {
+        *band = &m->decoder_band[level - 1];
+    } else {
+        return 0;
+    }
+    *rows = -2;
+    if (value_length == 5 && memcmp(value, "whole", 5) == 0) {
+        *rows = PYD_BAND_WHOLE;
+    } else if (value_length > 4 && value_length <= 9 && memcmp(value, "rows", 4) == 0 &&
+               value[4] != '0') {
+        int32_t n = 0;
+        for (size_t i = 4; i < value_length && n >= 0; i++) {
+            n = value[i] >= '0' && value[i] <= '9' ? 10 * n + (value[i] - '0') : -1;
+        }
+        *rows = n >= 1 && n <= PYDNET_MAX_INPUT_SIDE ? n : -2;
+    }
+    return 1;
+}
+
 /* Parses a plan (pydnet_options.plan) against the model's layers, list[0 .. count): chosen[i]
- * becomes the algorithm of the conv layer of tensor i that the plan names, else -1. */
-static pydnet_status parse_plan(const pydnet_model *m, const char *plan, const pyd_tensor *list,
+ * becomes the algorithm of the conv layer of tensor i that the plan names, else -1; the chains
+ * it names get their band in the model (encoder_band, decoder_band). */
+static pydnet_status parse_plan(pydnet_model *m, const char *plan, const pyd_tensor *list,
                                 size_t count, int32_t *chosen, pydnet_error *error) {
     for (size_t i = 0; i < count; i++) {
         chosen[i] = -1;
@@ -125,6 +183,45 @@ static pydnet_status parse_plan(const pydnet_model *m, const char *plan, const p
                                  "L1.estimator.disp3=winograd6)",
                                  (int)(entry < 64 ? entry : 64), at);
         }
+        int32_t *band = NULL, rows = 0;
+        if (chain_entry(m, at, name_length, value, value_length, &band, &rows)) {
+            if (rows == -2) {
+                return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                                     "plan entry '%.*s': a chain's band is whole or rows<n>, n "
+                                     "1..%d",
+                                     (int)(entry < 64 ? entry : 64), at, PYDNET_MAX_INPUT_SIDE);
+            }
+            if (*band != 0) {
+                return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                                     "plan names chain '%.*s' twice", (int)name_length, at);
+            }
+            *band = rows;
+            at += entry;
+            if (*at == ',') {
+                at++;
+                if (*at == '\0') {
+                    return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                                         "the plan ends in a comma");
+                }
+            }
+            continue;
+        }
+        size_t found = count;
+        for (size_t i = 0; i < count && found == count; i++) {
+            if (list[i].kind == PYD_TENSOR_CONV_WEIGHT) {
+                char name[32];
+                pyd_conv_layer_name(m, list[i].conv, name, sizeof name);
+                if (strlen(name) == name_length && memcmp(name, at, name_length) == 0) {
+                    found = i;
+                }
+            }
+        }
+        if (found == count) {
+            return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                                 "plan entry '%.*s': this model has no 3x3 convolution layer "
+                                 "or chain '%.*s' (pydnet_get_plan lists the layers)",
+                                 (int)(entry < 64 ? entry : 64), at, (int)name_length, at);
+        }
         int32_t algorithm = -1;
         static const pyd_conv_algorithm algorithms[] = {PYD_CONV_ALGORITHM_IM2COL,
                                                         PYD_CONV_ALGORITHM_WINOGRAD_F4,
@@ -140,22 +237,6 @@ static pydnet_status parse_plan(const pydnet_model *m, const char *plan, const p
                                  "plan entry '%.*s': the algorithm must be im2col, winograd4 or "
                                  "winograd6",
                                  (int)(entry < 64 ? entry : 64), at);
-        }
-        size_t found = count;
-        for (size_t i = 0; i < count && found == count; i++) {
-            if (list[i].kind == PYD_TENSOR_CONV_WEIGHT) {
-                char name[32];
-                pyd_conv_layer_name(m, list[i].conv, name, sizeof name);
-                if (strlen(name) == name_length && memcmp(name, at, name_length) == 0) {
-                    found = i;
-                }
-            }
-        }
-        if (found == count) {
-            return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
-                                 "plan entry '%.*s': this model has no 3x3 convolution layer "
-                                 "'%.*s' (pydnet_get_plan lists them)",
-                                 (int)(entry < 64 ? entry : 64), at, (int)name_length, at);
         }
         if (chosen[found] >= 0) {
             return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,

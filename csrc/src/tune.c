@@ -1,7 +1,8 @@
-/* tune.c: pydnet_measure_plan, the plan of this machine: the algorithm of every stride-1 layer
- * that this CPU runs fastest, from level-1 passes of the model loaded once for each algorithm
- * and profiled (api.c, profile.c), in alternating rounds so that a slow spell of a shared
- * machine falls on every algorithm alike. */
+/* tune.c: pydnet_measure_plan, the plan of this machine, from level-1 passes of the model
+ * loaded once per candidate and profiled (api.c, profile.c), in alternating rounds so that a slow
+ * spell of a shared machine falls on every candidate alike. First the algorithm of every
+ * stride-1 layer (one model per algorithm, each layer taking the fastest), then, with those
+ * algorithms, the band height of every band-fused chain (one model per band candidate). */
 #include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -9,57 +10,148 @@
 
 #include "error.h"
 
-#define CANDIDATES 3
-#define MAX_ROWS 128 /* more than the deepest pass's steps */
+#define MAX_CANDIDATES 4
+#define MAX_ROWS 128    /* more than the deepest pass's steps */
+#define MAX_CHAINS 12   /* an encoder level and a decoder a level */
 
-static const int32_t candidate_conv[CANDIDATES] = {PYDNET_CONV_IM2COL, PYDNET_CONV_WINOGRAD_F4,
-                                                   PYDNET_CONV_WINOGRAD_F6};
+static const int32_t algorithm_conv[3] = {PYDNET_CONV_IM2COL, PYDNET_CONV_WINOGRAD_F4,
+                                          PYDNET_CONV_WINOGRAD_F6};
 
 typedef struct measurement {
-    pydnet_model *model[CANDIDATES];
-    pydnet_workspace *workspace[CANDIDATES];
-    float *image;
-    pydnet_layer_profile *rows;
-    double *best;               /* [candidate][row]: the least of the rounds' medians, ms */
+    int32_t candidates;
+    pydnet_model *model[MAX_CANDIDATES];
+    pydnet_workspace *workspace[MAX_CANDIDATES];
+    pydnet_layer_profile rows[MAX_CANDIDATES][MAX_ROWS];
+    double best[MAX_CANDIDATES][MAX_ROWS];  /* the least of the rounds' medians, ms */
+    int32_t row_count;
 } measurement;
 
 static void release(measurement *t) {
-    for (int c = 0; c < CANDIDATES; c++) {
+    for (int c = 0; c < MAX_CANDIDATES; c++) {
         pydnet_workspace_free(t->workspace[c]);
         pydnet_free(t->model[c]);
+        t->workspace[c] = NULL;
+        t->model[c] = NULL;
     }
-    free(t->image);
-    free(t->rows);
-    free(t->best);
+}
+
+/* Loads candidate c with `options` (its conv and plan set by the caller). */
+static pydnet_status load(measurement *t, int c, const void *data, size_t size,
+                          const pydnet_options *options, pydnet_error *error) {
+    pydnet_status status = pydnet_load_from_memory(data, size, options, &t->model[c], error);
+    if (status == PYDNET_OK) {
+        status = pydnet_workspace_create(t->model[c], &t->workspace[c], error);
+    }
+    return status;
 }
 
 /* The rows of every candidate's pass, timed in `rounds` rounds that alternate the candidates. */
-static pydnet_status time_rows(measurement *t, int32_t height, int32_t width, int32_t rounds,
-                               int32_t *row_count, pydnet_error *error) {
+static pydnet_status time_rows(measurement *t, const float *image, int32_t height, int32_t width,
+                               int32_t rounds, pydnet_error *error) {
+    for (int c = 0; c < t->candidates; c++) {
+        for (int32_t l = 0; l < MAX_ROWS; l++) {
+            t->best[c][l] = HUGE_VAL;
+        }
+    }
     for (int32_t r = 0; r < rounds; r++) {
-        for (int c = 0; c < CANDIDATES; c++) {
-            pydnet_layer_profile *rows = t->rows + (size_t)c * MAX_ROWS;
+        for (int c = 0; c < t->candidates; c++) {
             int32_t count = 0;
             double total = 0.0;
             const pydnet_status status =
-                pydnet_profile(t->model[c], t->workspace[c], t->image, height, width, 1, 2, rows,
-                               MAX_ROWS, &count, &total, error);
+                pydnet_profile(t->model[c], t->workspace[c], image, height, width, 1, 2,
+                               t->rows[c], MAX_ROWS, &count, &total, error);
             if (status != PYDNET_OK) {
                 return status;
             }
-            if (count > MAX_ROWS || (c > 0 && count != *row_count)) {
+            if (count > MAX_ROWS || (c > 0 && count != t->row_count)) {
                 return pyd_set_error(error, PYDNET_ERROR_UNSUPPORTED,
                                      "the passes to compare have %d and %d layers",
-                                     (int)*row_count, (int)count);
+                                     (int)t->row_count, (int)count);
             }
-            *row_count = count;
+            t->row_count = count;
             for (int32_t l = 0; l < count; l++) {
-                double *best = &t->best[(size_t)c * MAX_ROWS + (size_t)l];
-                *best = rows[l].median_ms < *best ? rows[l].median_ms : *best;
+                const double ms = t->rows[c][l].median_ms;
+                t->best[c][l] = ms < t->best[c][l] ? ms : t->best[c][l];
             }
         }
     }
     return PYDNET_OK;
+}
+
+/* Appends ",name=value" (no comma first) to plan; -1 if it does not fit. */
+static int append(char *plan, size_t plan_size, const char *name, const char *value) {
+    const size_t length = strlen(plan);
+    const int w = snprintf(plan + length, plan_size - length, "%s%s=%s", length > 0 ? "," : "",
+                           name, value);
+    if (w < 0 || (size_t)w >= plan_size - length) {
+        plan[length] = '\0';
+        return -1;
+    }
+    return 0;
+}
+
+/* A band-fused chain of the pass: its name in the plan and its candidate bands. */
+typedef struct chain {
+    char name[32];          /* "pyramid.conv1", "L1.estimator" */
+    int32_t bands[MAX_CANDIDATES], count;
+} chain;
+
+static int32_t gcd(int32_t a, int32_t b) { return b == 0 ? a : gcd(b, a % b); }
+
+/* The chains of a profile's rows (the fused ones show ", band N" in their kernel) and their
+ * candidate bands: the rule's (plan.c), then multiples of the chain's tile (every member's
+ * output tile) from 4 rows to a quarter of the map, spread, as the rule's own range. */
+static int32_t find_chains(const pydnet_layer_profile *rows, int32_t count, chain *chains) {
+    int32_t n = 0;
+    for (int32_t l = 0; l < count; l++) {
+        const char *band = strstr(rows[l].kernel, ", band ");
+        if (band == NULL) {
+            continue;
+        }
+        /* the chain's name: the layer's without "a"/"b" or ".disp<j>" */
+        char name[32];
+        snprintf(name, sizeof name, "%s", rows[l].name);
+        char *cut = strstr(name, ".disp");
+        if (cut != NULL) {
+            *cut = '\0';
+        } else if (strlen(name) > 0) {
+            name[strlen(name) - 1] = '\0';
+        }
+        if (n > 0 && strcmp(chains[n - 1].name, name) == 0) {
+            continue; /* a later member of the chain just found */
+        }
+        if (n == MAX_CHAINS) {
+            break;
+        }
+        chain *c = &chains[n++];
+        snprintf(c->name, sizeof c->name, "%s", name);
+        int32_t tile = 1;
+        for (int32_t j = l; j < count && strstr(rows[j].kernel, ", band ") != NULL; j++) {
+            if (strncmp(rows[j].name, name, strlen(name)) != 0) {
+                break;
+            }
+            const int32_t t = strstr(rows[j].kernel, "F6") != NULL   ? 6
+                              : strstr(rows[j].kernel, "F4") != NULL ? 4
+                                                                     : 1;
+            tile = tile / gcd(tile, t) * t;
+        }
+        const int32_t rule = atoi(band + strlen(", band "));
+        const int32_t least = (4 + tile - 1) / tile, most = rows[l].height / 4 / tile;
+        c->bands[0] = rule;
+        c->count = 1;
+        const int32_t span = most - least;
+        for (int32_t k = 0; k < 3 && span >= 0; k++) {
+            const int32_t b = tile * (least + (span * k + 1) / 3);
+            int seen = 0;
+            for (int32_t i = 0; i < c->count; i++) {
+                seen |= c->bands[i] == b;
+            }
+            if (!seen && b > 0) {
+                c->bands[c->count++] = b;
+            }
+        }
+    }
+    return n;
 }
 
 pydnet_status pydnet_measure_plan(const void *data, size_t size, const pydnet_options *options,
@@ -82,74 +174,146 @@ pydnet_status pydnet_measure_plan(const void *data, size_t size, const pydnet_op
         opts = *options;
     }
     opts.plan = NULL;
-    measurement t = {0};
-    pydnet_status status = PYDNET_OK;
-    for (int c = 0; c < CANDIDATES && status == PYDNET_OK; c++) {
-        opts.conv = candidate_conv[c];
-        status = pydnet_load_from_memory(data, size, &opts, &t.model[c], error);
-        if (status == PYDNET_OK) {
-            status = pydnet_workspace_create(t.model[c], &t.workspace[c], error);
-        }
-    }
-    if (status != PYDNET_OK) {
-        release(&t);
-        return status;
-    }
-    pydnet_info info;
-    pydnet_get_info(t.model[0], &info);
-    if (net_height == 0 && net_width == 0) {
-        net_height = info.input_height;
-        net_width = info.input_width;
-    }
-    if (net_height <= 0 || net_width <= 0 || net_height > PYDNET_MAX_INPUT_SIDE ||
-        net_width > PYDNET_MAX_INPUT_SIDE) {
-        release(&t);
-        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
-                             "network input size %dx%d: give positive multiples of %d, at most %d",
-                             (int)net_height, (int)net_width, 1 << info.num_levels,
-                             PYDNET_MAX_INPUT_SIDE);
-    }
-    const size_t pixels = (size_t)net_height * (size_t)net_width;
-    t.image = malloc(pixels * 3 * sizeof(float));
-    t.rows = malloc(CANDIDATES * MAX_ROWS * sizeof *t.rows);
-    t.best = malloc(CANDIDATES * MAX_ROWS * sizeof *t.best);
-    if (t.image == NULL || t.rows == NULL || t.best == NULL) {
-        release(&t);
+    measurement *t = calloc(1, sizeof *t);
+    chain *chains = calloc(MAX_CHAINS, sizeof *chains);
+    char *trial = malloc(PYDNET_PLAN_SIZE);
+    float *image = NULL;
+    if (t == NULL || chains == NULL || trial == NULL) {
+        free(t);
+        free(chains);
+        free(trial);
         return pyd_set_error(error, PYDNET_ERROR_OUT_OF_MEMORY, "out of memory");
     }
-    /* Any image times the same: a fixed pattern in [0, 1] (no denormals, no NaNs). */
-    for (size_t i = 0; i < pixels * 3; i++) {
-        t.image[i] = (float)((i * 37) % 256) / 255.0f;
+    /* Phase 1: one model per algorithm. */
+    t->candidates = 3;
+    pydnet_status status = PYDNET_OK;
+    for (int c = 0; c < 3 && status == PYDNET_OK; c++) {
+        opts.conv = algorithm_conv[c];
+        status = load(t, c, data, size, &opts, error);
     }
-    for (size_t i = 0; i < CANDIDATES * MAX_ROWS; i++) {
-        t.best[i] = HUGE_VAL;
+    if (status == PYDNET_OK) {
+        pydnet_info info;
+        pydnet_get_info(t->model[0], &info);
+        if (net_height == 0 && net_width == 0) {
+            net_height = info.input_height;
+            net_width = info.input_width;
+        }
+        if (net_height <= 0 || net_width <= 0 || net_height > PYDNET_MAX_INPUT_SIDE ||
+            net_width > PYDNET_MAX_INPUT_SIDE) {
+            status = pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                                   "network input size %dx%d: give positive multiples of %d, at "
+                                   "most %d",
+                                   (int)net_height, (int)net_width, 1 << info.num_levels,
+                                   PYDNET_MAX_INPUT_SIDE);
+        }
     }
-    int32_t count = 0;
-    status = time_rows(&t, net_height, net_width, rounds, &count, error);
-    size_t length = 0;
-    for (int32_t l = 0; l < count && status == PYDNET_OK; l++) {
+    const size_t pixels = status == PYDNET_OK ? (size_t)net_height * (size_t)net_width : 0;
+    if (status == PYDNET_OK) {
+        image = malloc(pixels * 3 * sizeof(float));
+        if (image == NULL) {
+            status = pyd_set_error(error, PYDNET_ERROR_OUT_OF_MEMORY, "out of memory");
+        }
+    }
+    if (status == PYDNET_OK) {
+        /* Any image times the same: a fixed pattern in [0, 1] (no denormals, no NaNs). */
+        for (size_t i = 0; i < pixels * 3; i++) {
+            image[i] = (float)((i * 37) % 256) / 255.0f;
+        }
+        status = time_rows(t, image, net_height, net_width, rounds, error);
+    }
+    for (int32_t l = 0; l < t->row_count && status == PYDNET_OK; l++) {
         /* A stride-1 convolution is what the Winograd candidates run by Winograd. */
-        const pydnet_layer_profile *f4 = &t.rows[MAX_ROWS + (size_t)l];
+        const pydnet_layer_profile *f4 = &t->rows[1][l];
         if (strncmp(f4->kernel, "winograd", strlen("winograd")) != 0) {
             continue;
         }
         int best = 0;
-        for (int c = 1; c < CANDIDATES; c++) {
-            if (t.best[(size_t)c * MAX_ROWS + (size_t)l] <
-                t.best[(size_t)best * MAX_ROWS + (size_t)l]) {
-                best = c;
-            }
+        for (int c = 1; c < 3; c++) {
+            best = t->best[c][l] < t->best[best][l] ? c : best;
         }
-        const int w = snprintf(plan + length, plan_size - length, "%s%s=%s",
-                               length > 0 ? "," : "", f4->name,
-                               pydnet_conv_name(candidate_conv[best]));
-        if (w < 0 || (size_t)w >= plan_size - length) {
+        if (append(plan, plan_size, f4->name, pydnet_conv_name(algorithm_conv[best])) != 0) {
             status = pyd_set_error(error, PYDNET_ERROR_UNSUPPORTED, "the plan does not fit");
-            plan[0] = '\0';
-        } else {
-            length += (size_t)w;
         }
     }
-    release(&t);
+    release(t);
+    /* Phase 2: with those algorithms, one model per band candidate of every fused chain. */
+    int32_t chain_count = 0;
+    if (status == PYDNET_OK) {
+        opts.conv = PYDNET_CONV_AUTO;
+        opts.plan = plan;
+        t->candidates = 1;
+        status = load(t, 0, data, size, &opts, error);
+        int32_t count = 0;
+        double total = 0.0;
+        if (status == PYDNET_OK) {
+            status = pydnet_profile(t->model[0], t->workspace[0], image, net_height, net_width,
+                                    1, 1, t->rows[0], MAX_ROWS, &count, &total, error);
+        }
+        if (status == PYDNET_OK) {
+            chain_count = find_chains(t->rows[0], count < MAX_ROWS ? count : MAX_ROWS, chains);
+        }
+        release(t);
+    }
+    int32_t candidates = 0;
+    for (int32_t k = 0; k < chain_count; k++) {
+        candidates = chains[k].count > candidates ? chains[k].count : candidates;
+    }
+    if (status == PYDNET_OK && candidates > 1) {
+        t->candidates = candidates;
+        for (int c = 0; c < candidates && status == PYDNET_OK; c++) {
+            snprintf(trial, PYDNET_PLAN_SIZE, "%s", plan);
+            for (int32_t k = 0; k < chain_count; k++) {
+                const chain *ch = &chains[k];
+                char value[16];
+                snprintf(value, sizeof value, "rows%d",
+                         (int)ch->bands[c < ch->count ? c : ch->count - 1]);
+                if (append(trial, PYDNET_PLAN_SIZE, ch->name, value) != 0) {
+                    status = pyd_set_error(error, PYDNET_ERROR_UNSUPPORTED,
+                                           "the plan does not fit");
+                }
+            }
+            opts.plan = trial;
+            if (status == PYDNET_OK) {
+                status = load(t, c, data, size, &opts, error);
+            }
+        }
+        if (status == PYDNET_OK) {
+            status = time_rows(t, image, net_height, net_width, rounds, error);
+        }
+        for (int32_t k = 0; k < chain_count && status == PYDNET_OK; k++) {
+            /* the chain's time: its members' rows */
+            const chain *ch = &chains[k];
+            double least = HUGE_VAL;
+            int32_t best = ch->bands[0];
+            for (int c = 0; c < ch->count; c++) {
+                double sum = 0.0;
+                int32_t members = 0;
+                for (int32_t l = 0; l < t->row_count; l++) {
+                    if (strncmp(t->rows[c][l].name, ch->name, strlen(ch->name)) == 0 &&
+                        strstr(t->rows[c][l].kernel, ", band ") != NULL) {
+                        sum += t->best[c][l];
+                        members++;
+                    }
+                }
+                if (members > 0 && sum < least) {
+                    least = sum;
+                    best = ch->bands[c];
+                }
+            }
+            char value[16];
+            snprintf(value, sizeof value, "rows%d", (int)best);
+            if (append(plan, plan_size, ch->name, value) != 0) {
+                status = pyd_set_error(error, PYDNET_ERROR_UNSUPPORTED, "the plan does not fit");
+            }
+        }
+        release(t);
+    }
+    if (status != PYDNET_OK) {
+        plan[0] = '\0';
+    }
+    free(image);
+    free(t);
+    free(chains);
+    free(trial);
     return status == PYDNET_OK ? pyd_set_ok(error) : status;
 }
