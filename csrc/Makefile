@@ -12,6 +12,8 @@
 #                                        libFuzzer on pydnet_load_from_memory (clang; ASan + UBSan)
 #   make -C csrc fuzz-run-ppm FUZZ_SECONDS=60 (or FUZZ_RUNS=1000000)
 #                                        libFuzzer on the CLI's PPM reader
+#   make -C csrc fuzz-run-plan FUZZ_SECONDS=30
+#                                        libFuzzer on pydnet_options.plan
 #   make -C csrc BUILD=build/valgrind valgrind
 #                                        the C and CLI tests under valgrind's memcheck
 #   make -C csrc examples                csrc/examples/ linked against the static library
@@ -110,7 +112,7 @@ CONFIG_STAMP := $(BUILD)/config.stamp
 $(shell mkdir -p $(BUILD) && echo '$(CONFIG)' | cmp -s - $(CONFIG_STAMP) || echo '$(CONFIG)' > $(CONFIG_STAMP))
 
 .PHONY: all lib cli tests test test-c test-noalloc test-cli examples install uninstall clean \
-        fuzz fuzz-corpus fuzz-run fuzz-run-ppm valgrind sizes info
+        fuzz fuzz-corpus fuzz-run fuzz-run-ppm fuzz-run-plan valgrind sizes info
 .DEFAULT_GOAL := all
 
 all: lib cli
@@ -274,7 +276,12 @@ $(FUZZ_DIR)/fuzz_ppm: fuzz/fuzz_ppm.c fuzz/require.h cli/netpbm.c cli/netpbm.h
 	@mkdir -p $(@D)
 	$(FUZZ_CC) $(FUZZ_CFLAGS) -fsanitize=fuzzer -o $@ $(filter %.c,$^) -lm
 
-fuzz: $(FUZZ_DIR)/fuzz_load $(FUZZ_DIR)/make_corpus $(FUZZ_DIR)/fuzz_ppm
+$(FUZZ_DIR)/fuzz_plan: fuzz/fuzz_plan.c fuzz/require.h tests/weights_gen.c tests/weights_gen.h \
+                       $(FUZZ_OBJECTS) include/pydnet.h common/crc32.h
+	$(FUZZ_CC) $(FUZZ_CFLAGS) -fsanitize=fuzzer -Iinclude -Itests -o $@ fuzz/fuzz_plan.c \
+	  tests/weights_gen.c $(FUZZ_OBJECTS) -pthread -lm
+
+fuzz: $(FUZZ_DIR)/fuzz_load $(FUZZ_DIR)/make_corpus $(FUZZ_DIR)/fuzz_ppm $(FUZZ_DIR)/fuzz_plan
 
 fuzz-corpus: $(FUZZ_DIR)/make_corpus
 	@rm -rf $(FUZZ_DIR)/seeds && mkdir -p $(FUZZ_DIR)/seeds $(FUZZ_DIR)/corpus
@@ -295,6 +302,16 @@ fuzz-run-ppm: $(FUZZ_DIR)/fuzz_ppm
 	$(FUZZ_DIR)/fuzz_ppm -max_total_time=$(FUZZ_SECONDS) $(if $(FUZZ_RUNS),-runs=$(FUZZ_RUNS)) \
 	  -max_len=4096 -timeout=20 -rss_limit_mb=2048 -print_final_stats=1 -dict=fuzz/ppm.dict \
 	  -artifact_prefix=$(FUZZ_DIR)/ppm- $(FUZZ_DIR)/ppm-corpus $(FUZZ_DIR)/ppm-seeds
+
+# Plans (pydnet_options.plan), from a few valid ones.
+fuzz-run-plan: $(FUZZ_DIR)/fuzz_plan
+	@rm -rf $(FUZZ_DIR)/plan-seeds && mkdir -p $(FUZZ_DIR)/plan-seeds $(FUZZ_DIR)/plan-corpus
+	printf 'pyramid.conv1b=winograd4,L1.estimator.disp3=winograd6' > $(FUZZ_DIR)/plan-seeds/algorithms
+	printf 'L1.estimator=rows6,pyramid.conv1=rows2,L2.estimator=whole' > $(FUZZ_DIR)/plan-seeds/bands
+	printf 'L1.disparity=winograd4,L3.estimator=rows4,pyramid.conv2a=im2col' > $(FUZZ_DIR)/plan-seeds/mixed
+	$(FUZZ_DIR)/fuzz_plan -max_total_time=$(FUZZ_SECONDS) $(if $(FUZZ_RUNS),-runs=$(FUZZ_RUNS)) \
+	  -max_len=2100 -timeout=20 -rss_limit_mb=2048 -print_final_stats=1 -dict=fuzz/plan.dict \
+	  -artifact_prefix=$(FUZZ_DIR)/plan- $(FUZZ_DIR)/plan-corpus $(FUZZ_DIR)/plan-seeds
 
 clean:
 	rm -rf $(BUILD)

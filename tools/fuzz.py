@@ -13,6 +13,7 @@ Python targets (atheris, libFuzzer's engine for Python; the package's code is in
 C targets (libFuzzer with ASan + UBSan, built by make -C csrc; needs clang):
   ppm        the CLI's PPM reader (csrc/fuzz/fuzz_ppm.c), checked against a second reading.
   load       the C loader, pydnet_load_from_memory (csrc/fuzz/fuzz_load.c).
+  plan       a per-layer plan, pydnet_options.plan (csrc/fuzz/fuzz_plan.c).
 
 Each target starts from a corpus of valid files made here: small PyD-Nets saved by TensorFlow
 (checkpoints, and TFLite files from its converter), exported by this package and by
@@ -41,7 +42,7 @@ from typing import Any, Callable
 
 ROOT = Path(__file__).resolve().parents[1]
 PYTHON_TARGETS = ("tf_bundle", "onnx", "tflite")
-C_TARGETS = {"ppm": "fuzz-run-ppm", "load": "fuzz-run"}
+C_TARGETS = {"ppm": "fuzz-run-ppm", "load": "fuzz-run", "plan": "fuzz-run-plan"}
 DEFAULT_SECONDS = 30
 
 
