@@ -1,4 +1,5 @@
-"""Writing output files: the one atomic writer of the package (weights.bin, .onnx, depth maps).
+"""Writing output files: the one atomic writer of the package (weights.bin, .onnx, depth maps),
+and the package's cache folder (released models, measured plans).
 
 An output replaces a regular file, or appears at a new path; it never replaces what is not a
 regular file (a device such as /dev/null, a FIFO, a socket, a folder). A symbolic link at the
@@ -11,6 +12,7 @@ import errno
 import os
 import secrets
 import stat
+import sys
 from pathlib import Path
 
 # What a path can hold besides a regular file, a folder or a link, in words.
@@ -111,3 +113,22 @@ def write_atomically(path: str | os.PathLike[str], data: bytes) -> None:
         except FileNotFoundError:
             pass
         raise
+
+
+CACHE_VARIABLE = "PYDNET_CACHE"
+
+
+def cache_dir() -> Path:
+    """$PYDNET_CACHE, else ``pydnet-engine`` in the platform's cache folder."""
+    own = os.environ.get(CACHE_VARIABLE)
+    if own:
+        return Path(own).expanduser().absolute()
+    home = Path.home()
+    if sys.platform == "win32":
+        base = Path(os.environ.get("LOCALAPPDATA") or home / "AppData" / "Local")
+    elif sys.platform == "darwin":
+        base = home / "Library" / "Caches"
+    else:
+        xdg = os.environ.get("XDG_CACHE_HOME")
+        base = Path(xdg) if xdg and os.path.isabs(xdg) else home / ".cache"  # relative: ignored
+    return base / "pydnet-engine"

@@ -4,7 +4,7 @@ by the C library (pydnet_measure_plan, a few seconds) and cached.
 A plan is a string of ``name=algorithm`` entries (see pydnet_options.plan in pydnet.h). The
 cache holds one small text file a (weights, CPU, ISA, thread count, network size, library
 version): ``plans/<key>.txt`` in the model cache folder (``$PYDNET_CACHE``, see
-pydnet_engine.pretrained). A cached plan that the library refuses (a damaged file) is measured
+pydnet_engine.files.cache_dir). A cached plan that the library refuses (a damaged file) is measured
 again; a cache that cannot be written costs a new measurement on the next load, nothing else.
 """
 
@@ -17,6 +17,8 @@ from pathlib import Path
 from typing import Any
 
 from ._pydnet import ffi, lib
+from .errors import error_for_status
+from .files import cache_dir, write_atomically
 
 __all__ = ["MEASURE", "cpu_identity", "measure_plan", "plan_cache_path"]
 
@@ -58,8 +60,6 @@ def _threads(threads: int) -> int:
 
 def plan_cache_path(data: bytes, threads: int, isa: str, size: tuple[int, int]) -> Path:
     """The cache file of the plan of weights `data` on this CPU."""
-    from .pretrained import cache_dir  # pretrained imports model, which imports this module
-
     version = ffi.string(lib.pydnet_version()).decode()
     key = hashlib.sha256()
     for part in (
@@ -76,8 +76,6 @@ def plan_cache_path(data: bytes, threads: int, isa: str, size: tuple[int, int]) 
 
 def measure_plan(data: Any, options: Any, size: tuple[int, int], rounds: int = 3) -> str:
     """pydnet_measure_plan on weights `data` (bytes or a cffi buffer) with `options`."""
-    from .model import _raise_for  # model imports this module
-
     plan = ffi.new("char[]", lib.PYDNET_PLAN_SIZE)
     error = ffi.new("pydnet_error *")
     with ffi.from_buffer(data) as buffer:
@@ -92,7 +90,11 @@ def measure_plan(data: Any, options: Any, size: tuple[int, int], rounds: int = 3
             lib.PYDNET_PLAN_SIZE,
             error,
         )
-    _raise_for(status, error)
+    if status != lib.PYDNET_OK:
+        raise error_for_status(
+            ffi.string(lib.pydnet_status_string(status)).decode(),
+            ffi.string(error.message).decode(errors="replace"),
+        )
     return ffi.string(plan).decode()
 
 
@@ -113,8 +115,6 @@ def read_cached(path: Path) -> str | None:
 def write_cached(path: Path, plan: str) -> None:
     """Stores a plan in the cache; a cache that cannot be written is skipped (the next load
     measures again)."""
-    from .files import write_atomically
-
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         write_atomically(path, plan.encode("ascii") + b"\n")

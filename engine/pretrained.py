@@ -45,7 +45,7 @@ from .errors import (
     TFCheckpointError,
     WeightsError,
 )
-from .files import write_atomically
+from .files import CACHE_VARIABLE, cache_dir, write_atomically
 from .importers.tensorflow import convert_tf_checkpoint
 from .importers.tf_bundle import TFCheckpoint, crc32c, resolve_prefix
 from .model import Model, _check_threads, load
@@ -64,7 +64,6 @@ __all__ = [
     "model_dir",
 ]
 
-CACHE_VARIABLE = "PYDNET_CACHE"
 BASE_URL_VARIABLE = "PYDNET_DOWNLOAD_BASE_URL"
 _GITHUB_RAW = "https://raw.githubusercontent.com"
 WEIGHTS_NAME = "weights.bin"
@@ -220,22 +219,6 @@ def _model(name: object) -> PretrainedModel:
 
 # ------------------------------------------------------------------------------------------------
 # Cache folder, state and lock
-
-
-def cache_dir() -> Path:
-    """$PYDNET_CACHE, else ``pydnet-engine`` in the platform's cache folder."""
-    own = os.environ.get(CACHE_VARIABLE)
-    if own:
-        return Path(own).expanduser().absolute()
-    home = Path.home()
-    if sys.platform == "win32":
-        base = Path(os.environ.get("LOCALAPPDATA") or home / "AppData" / "Local")
-    elif sys.platform == "darwin":
-        base = home / "Library" / "Caches"
-    else:
-        xdg = os.environ.get("XDG_CACHE_HOME")
-        base = Path(xdg) if xdg and os.path.isabs(xdg) else home / ".cache"  # relative: ignored
-    return base / "pydnet-engine"
 
 
 def model_dir(name: str) -> Path:
