@@ -1,9 +1,9 @@
 /* 3x3 stride-1 convolution by Winograd F(4x4, 3x3) or F(6x6, 3x3), fused per block of tiles:
  * transform the input of a block of nt tiles (a linear tile index that crosses tile rows), run
- * one GEMM per frequency on the conv micro-kernels ([nt][cin] x [cin][cout]), and
- * inverse-transform with bias and activation straight into the output. A block's transformed
- * input and GEMM output stay in L2; the whole layer's transformed input is never materialised
- * (../shared/notes/conv3x3.md). */
+ * one GEMM per frequency on the conv micro-kernels ([nt][cin] x [cin][cout], its rows a tile
+ * apart in the tile-major buffers), and inverse-transform with bias and activation straight into
+ * the output. A block's transformed input and GEMM output stay in L2; the whole layer's
+ * transformed input is never materialised (../shared/notes/conv3x3.md). */
 #include <string.h>
 
 #include "../common/aligned_alloc.h"
@@ -70,10 +70,18 @@ void pyd_wino_pack(int32_t m, int32_t in_channels, int32_t out_channels, uint32_
     }
 }
 
+/* Floats from one tile to the next in a block's transformed input (alpha^2 x cin) or GEMM
+ * output (alpha^2 x ldm). Tile-major, so that a tile's transforms read and write one contiguous
+ * run (frequency-major made 64 streams of F(6,3) at every tile, which missed the caches on a
+ * 512 KiB L2); the GEMM of a frequency reads its rows (tiles) this far apart. One cache line
+ * more, so that those rows do not all fall in one L1 set (4 KiB multiples apart). */
+static size_t tile_stride(size_t a, size_t channels) { return a * a * channels + 16; }
+
 /* Tiles per block: whole micro-kernel tiles, as many as the buffers allow. */
 static size_t block_tiles_max(int32_t m, int32_t in_channels, int32_t out_channels, size_t mr) {
     const size_t a = alpha_of(m);
-    const size_t per_tile = a * a * ((size_t)in_channels + ldm_of(out_channels));
+    const size_t per_tile =
+        tile_stride(a, (size_t)in_channels) + tile_stride(a, ldm_of(out_channels));
     const size_t n = BLOCK_FLOATS / (per_tile * mr);
     return (n > 0 ? n : 1) * mr;
 }
@@ -81,7 +89,7 @@ static size_t block_tiles_max(int32_t m, int32_t in_channels, int32_t out_channe
 size_t pyd_wino_scratch_floats(int32_t m, int32_t in_channels, int32_t out_channels,
                                uint32_t mr) {
     const size_t a = alpha_of(m), nt = block_tiles_max(m, in_channels, out_channels, mr);
-    return a * a * nt * ((size_t)in_channels + ldm_of(out_channels));
+    return nt * (tile_stride(a, (size_t)in_channels) + tile_stride(a, ldm_of(out_channels)));
 }
 
 size_t pyd_wino_job_init(pyd_wino_job *job, int threads) {
@@ -112,22 +120,23 @@ void pyd_wino_task(void *context, uint32_t thread, size_t task) {
     const float *zeros = job->packed + a * a * plane;
     const int32_t tiles_x = (int32_t)div_up((size_t)s->out_width, (size_t)m);
     const size_t tiles = (size_t)tiles_x * div_up((size_t)s->out_height, (size_t)m);
-    float *v = job->scratch + job->scratch_stride * thread, *mbuf = v + a * a * nt * cin;
+    const size_t sv = tile_stride(a, cin), sm = tile_stride(a, ldm);
+    float *v = job->scratch + job->scratch_stride * thread, *mbuf = v + nt * sv;
     const size_t first = task * nt, count = tiles - first < nt ? tiles - first : nt;
     const size_t rows = div_up(count, mr) * mr;
-    job->transforms->input(s, job->input, first, count, rows, nt, tiles_x, v);
+    job->transforms->input(s, job->input, first, count, rows, sv, tiles_x, v);
     for (size_t f = 0; f < a * a; f++) {
-        const float *vf = v + f * nt * cin;
-        float *mf = mbuf + f * nt * ldm;
+        const float *vf = v + f * cin;
+        float *mf = mbuf + f * ldm;
         for (size_t jb = 0; jb < blocks; jb++) {
             const float *u = job->packed + f * plane + jb * cin * nr;
             for (size_t r = 0; r < rows; r += mr) {
-                uk->fn(count - r < mr ? count - r : mr, cout - jb * nr, cin, vf + r * cin, cin, u,
-                       zeros, mf + r * ldm + jb * nr, ldm, PYD_ACTIVATION_NONE, 0.0f);
+                uk->fn(count - r < mr ? count - r : mr, cout - jb * nr, cin, vf + r * sv, sv, u,
+                       zeros, mf + r * sm + jb * nr, sm, PYD_ACTIVATION_NONE, 0.0f);
             }
         }
     }
-    job->transforms->output(s, mbuf, ldm, nt, first, count, tiles_x, job->bias, job->output);
+    job->transforms->output(s, mbuf, ldm, sm, first, count, tiles_x, job->bias, job->output);
 }
 
 int32_t pyd_conv3x3_winograd_run(int32_t m, int32_t ukernel, const pyd_conv3x3_shape *shape,

@@ -114,13 +114,15 @@ typedef void pyd_gemm_ukernel_fn(size_t mr, size_t nr, size_t k, const float *a,
                                  const float *b, const float *bias, float *c, size_t ldc,
                                  int32_t activation, float alpha);
 
-/* Winograd F(m, 3) transforms of one block of tiles (winograd_transforms.inc).
- * input:  tiles [first, first + count) of the input into v ([alpha^2][nt][cin]); tiles up to
- *         `rows` get zeros, so that whole micro-kernel tiles read defined values.
- * output: m ([alpha^2][nt][ldm]) of those tiles to the output, with bias and activation. */
+/* Winograd F(m, 3) transforms of one block of tiles (winograd_transforms.inc). Both buffers
+ * are tile-major, `ld` floats from one tile to the next: tile t's alpha^2 frequencies of cin (v)
+ * or ldm (m) floats each, so that a tile's transform reads or writes one contiguous run.
+ * input:  tiles [first, first + count) of the input into v; tiles up to `rows` get zeros, so
+ *         that whole micro-kernel tiles read defined values.
+ * output: m of those tiles to the output, with bias and activation. */
 typedef void pyd_wino_input_fn(const pyd_conv3x3_shape *s, const float *input, size_t first,
-                               size_t count, size_t rows, size_t nt, int32_t tiles_x, float *v);
-typedef void pyd_wino_output_fn(const pyd_conv3x3_shape *s, const float *m, size_t ldm, size_t nt,
+                               size_t count, size_t rows, size_t ld, int32_t tiles_x, float *v);
+typedef void pyd_wino_output_fn(const pyd_conv3x3_shape *s, const float *m, size_t ldm, size_t ld,
                                 size_t first, size_t count, int32_t tiles_x, const float *bias,
                                 float *output);
 

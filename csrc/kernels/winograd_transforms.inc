@@ -107,18 +107,17 @@ static inline void store_n(float *p, VEC v, size_t n) {
 #endif
 }
 
-/* Input transform of tiles [first, first + count) into v ([alpha^2][nt][cin]); tiles up to
- * `rows` get zeros so that whole micro-kernel tiles read defined values. */
+/* Input transform of tiles [first, first + count) into v, tile-major: tile t's alpha^2
+ * frequencies of cin floats from v + t * ld; tiles up to `rows` get zeros so that whole
+ * micro-kernel tiles read defined values. */
 #define DEFINE_INPUT(M, A, BT1D)                                                                  \
     void NAME(pyd_wino##M##_input)(const pyd_conv3x3_shape *s, const float *input, size_t first,  \
-                                   size_t count, size_t rows, size_t nt, int32_t tiles_x,         \
+                                   size_t count, size_t rows, size_t ld, int32_t tiles_x,         \
                                    float *v) {                                                    \
         const size_t cin = (size_t)s->in_channels;                                                \
         const size_t pixel = (size_t)s->in_stride, row = (size_t)s->in_width * pixel;             \
         for (size_t t = count; t < rows; t++) {                                                   \
-            for (int f = 0; f < (A) * (A); f++) {                                                 \
-                memset(v + ((size_t)f * nt + t) * cin, 0, cin * sizeof(float));                   \
-            }                                                                                     \
+            memset(v + t * ld, 0, (size_t)(A) * (A) * cin * sizeof(float));                       \
         }                                                                                         \
         for (size_t t = 0; t < count; t++) {                                                      \
             const int32_t tile = (int32_t)(first + t);                                            \
@@ -151,18 +150,19 @@ static inline void store_n(float *p, VEC v, size_t n) {
                     VEC w[A];                                                                     \
                     BT1D(tmp[i], w);                                                              \
                     for (int j = 0; j < (A); j++) {                                               \
-                        store_n(v + ((size_t)(i * (A) + j) * nt + t) * cin + c0, w[j], n);        \
+                        store_n(v + t * ld + (size_t)(i * (A) + j) * cin + c0, w[j], n);          \
                     }                                                                             \
                 }                                                                                 \
             }                                                                                     \
         }                                                                                         \
     }
 
-/* Output transform of m ([alpha^2][nt][ldm], columns past cout unwritten) for tiles
- * [first, first + count): bias, activation, and a store of the pixels inside the output. */
+/* Output transform of m (tile-major: tile t's alpha^2 frequencies of ldm floats from m + t * ld,
+ * columns past cout unwritten) for tiles [first, first + count): bias, activation, and a store
+ * of the pixels inside the output. */
 #define DEFINE_OUTPUT(M, A, AT1D)                                                                 \
     void NAME(pyd_wino##M##_output)(const pyd_conv3x3_shape *s, const float *m, size_t ldm,       \
-                                    size_t nt, size_t first, size_t count, int32_t tiles_x,       \
+                                    size_t ld, size_t first, size_t count, int32_t tiles_x,       \
                                     const float *bias, float *output) {                           \
         const size_t cout = (size_t)s->out_channels;                                              \
         const int leaky = s->activation == PYD_ACTIVATION_LEAKY_RELU;                             \
@@ -177,7 +177,7 @@ static inline void store_n(float *p, VEC v, size_t n) {
                 for (int j = 0; j < (A); j++) { /* columns */                                     \
                     VEC x[A], y[M];                                                               \
                     for (int i = 0; i < (A); i++) { /* lanes past cout were never written */   \
-                        x[i] = load_n(m + ((size_t)(i * (A) + j) * nt + t) * ldm + c0, n);        \
+                        x[i] = load_n(m + t * ld + (size_t)(i * (A) + j) * ldm + c0, n);          \
                     }                                                                             \
                     AT1D(x, y);                                                                   \
                     for (int i = 0; i < (M); i++) tmp[i][j] = y[i];                               \
