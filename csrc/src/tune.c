@@ -2,7 +2,8 @@
  * loaded once per candidate and profiled (api.c, profile.c), in alternating rounds so that a slow
  * spell of a shared machine falls on every candidate alike. First the algorithm of every
  * stride-1 layer (one model per algorithm, each layer taking the fastest), then, with those
- * algorithms, the band height of every band-fused chain (one model per band candidate). */
+ * algorithms, the band height of every band-fused chain (one model per band candidate); each
+ * keeps the library's own rule unless another candidate beats it by MARGIN. */
 #include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -11,6 +12,10 @@
 #include "error.h"
 
 #define MAX_CANDIDATES 4
+/* A candidate replaces the library's rule (plan.c, prepack.c) only if it takes less than this
+ * share of the rule's time: on a noisy machine a plain minimum flips on noise, and the rule is
+ * right more often than not. */
+#define MARGIN 0.97
 #define MAX_ROWS 128    /* more than the deepest pass's steps */
 #define MAX_CHAINS 12   /* an encoder level and a decoder a level */
 
@@ -86,6 +91,21 @@ static int append(char *plan, size_t plan_size, const char *name, const char *va
     if (w < 0 || (size_t)w >= plan_size - length) {
         plan[length] = '\0';
         return -1;
+    }
+    return 0;
+}
+
+/* The algorithm (0 im2col, 1 F(4,3), 2 F(6,3)) that `rule`, a pydnet_get_plan string, gives
+ * layer `name`; 0 if it does not list it. */
+static int rule_algorithm(const char *rule, const char *name) {
+    const size_t n = strlen(name);
+    for (const char *at = rule; (at = strstr(at, name)) != NULL; at += n) {
+        if ((at == rule || at[-1] == ',') && at[n] == '=') {
+            const char *value = at + n + 1;
+            return strncmp(value, "winograd6", 9) == 0   ? 2
+                   : strncmp(value, "winograd4", 9) == 0 ? 1
+                                                         : 0;
+        }
     }
     return 0;
 }
@@ -176,17 +196,24 @@ pydnet_status pydnet_measure_plan(const void *data, size_t size, const pydnet_op
     opts.plan = NULL;
     measurement *t = calloc(1, sizeof *t);
     chain *chains = calloc(MAX_CHAINS, sizeof *chains);
-    char *trial = malloc(PYDNET_PLAN_SIZE);
+    char *trial = malloc(PYDNET_PLAN_SIZE), *rule = malloc(PYDNET_PLAN_SIZE);
     float *image = NULL;
-    if (t == NULL || chains == NULL || trial == NULL) {
+    if (t == NULL || chains == NULL || trial == NULL || rule == NULL) {
         free(t);
         free(chains);
         free(trial);
+        free(rule);
         return pyd_set_error(error, PYDNET_ERROR_OUT_OF_MEMORY, "out of memory");
     }
+    /* The rule's algorithms, which a candidate must beat by the margin. */
+    opts.conv = PYDNET_CONV_AUTO;
+    pydnet_status status = load(t, 0, data, size, &opts, error);
+    if (status == PYDNET_OK) {
+        pydnet_get_plan(t->model[0], rule, PYDNET_PLAN_SIZE);
+    }
+    release(t);
     /* Phase 1: one model per algorithm. */
     t->candidates = 3;
-    pydnet_status status = PYDNET_OK;
     for (int c = 0; c < 3 && status == PYDNET_OK; c++) {
         opts.conv = algorithm_conv[c];
         status = load(t, c, data, size, &opts, error);
@@ -227,9 +254,12 @@ pydnet_status pydnet_measure_plan(const void *data, size_t size, const pydnet_op
         if (strncmp(f4->kernel, "winograd", strlen("winograd")) != 0) {
             continue;
         }
-        int best = 0;
-        for (int c = 1; c < 3; c++) {
-            best = t->best[c][l] < t->best[best][l] ? c : best;
+        const int ruled = rule_algorithm(rule, f4->name);
+        int best = ruled;
+        for (int c = 0; c < 3; c++) {
+            if (t->best[c][l] < MARGIN * t->best[ruled][l] && t->best[c][l] < t->best[best][l]) {
+                best = c;
+            }
         }
         if (append(plan, plan_size, f4->name, pydnet_conv_name(algorithm_conv[best])) != 0) {
             status = pyd_set_error(error, PYDNET_ERROR_UNSUPPORTED, "the plan does not fit");
@@ -283,7 +313,7 @@ pydnet_status pydnet_measure_plan(const void *data, size_t size, const pydnet_op
         for (int32_t k = 0; k < chain_count && status == PYDNET_OK; k++) {
             /* the chain's time: its members' rows */
             const chain *ch = &chains[k];
-            double least = HUGE_VAL;
+            double least = HUGE_VAL, ruled = HUGE_VAL; /* bands[0] is the rule's */
             int32_t best = ch->bands[0];
             for (int c = 0; c < ch->count; c++) {
                 double sum = 0.0;
@@ -295,7 +325,10 @@ pydnet_status pydnet_measure_plan(const void *data, size_t size, const pydnet_op
                         members++;
                     }
                 }
-                if (members > 0 && sum < least) {
+                if (c == 0) {
+                    ruled = members > 0 ? sum : HUGE_VAL;
+                }
+                if (members > 0 && sum < least && (c == 0 || sum < MARGIN * ruled)) {
                     least = sum;
                     best = ch->bands[c];
                 }
@@ -315,5 +348,6 @@ pydnet_status pydnet_measure_plan(const void *data, size_t size, const pydnet_op
     free(t);
     free(chains);
     free(trial);
+    free(rule);
     return status == PYDNET_OK ? pyd_set_ok(error) : status;
 }
