@@ -84,12 +84,18 @@
 
 /* A busy machine (more runnable threads than cores): when the caller, out of items, waits for a
  * straggler much longer than its own items took (a worker the OS descheduled while it held an
- * item), the next jobs of the pool run on the caller alone for SOLO_NS, after which a job tries
- * the workers again. A straggler costs a whole time slice (milliseconds) at every layer, which
- * made two threads slower than one beside one busy process per core; one thread is never slower
- * than that. Idle, a wait lasts at most about one item, so the fallback does not trigger. */
+ * item), twice within STRAGGLER_WINDOW_NS, the next jobs of the pool run on the caller alone for
+ * a while, after which a job tries the workers again. The while starts at SOLO_MIN_NS and
+ * doubles, up to SOLO_MAX_NS, each time the stragglers come back right after it; a second
+ * without one starts it over. A straggler costs a whole time slice (milliseconds) at every
+ * layer, which made two threads slower than one beside one busy process per core; one thread is
+ * never slower than that. Idle, a wait lasts at most about one item; a lone long one (a
+ * hypervisor's pause) does not trigger the fallback. */
 #define STRAGGLER_NS 1000000u
-#define SOLO_NS 200000000u
+#define STRAGGLER_WINDOW_NS 100000000u
+#define SOLO_MIN_NS 25000000u
+#define SOLO_MAX_NS 400000000u
+#define CALM_NS 1000000000u
 
 /* Keeps the words that every thread writes on cache lines of their own. */
 #define CACHE_LINE 64
@@ -126,6 +132,8 @@ struct crew {
 struct pyd_threadpool {
     _Atomic int owner;      /* 0, or the pid of the process whose thread is running a job */
     _Atomic uint64_t solo_until;    /* now_ns() until which jobs run on the caller alone */
+    _Atomic uint64_t straggled;     /* now_ns() of the last straggler, 0 for none */
+    _Atomic uint64_t solo_ns;       /* the next fallback's length */
     uint32_t threads;
     /* Replaced only by the lock's holder. Atomic because a fork may copy the pool at any point of
      * a replacement, and the child must then see either no crew or a complete one. */
@@ -345,6 +353,8 @@ pyd_threadpool *pyd_threadpool_create(uint32_t threads) {
     }
     atomic_init(&pool->owner, 0);
     atomic_init(&pool->solo_until, 0);
+    atomic_init(&pool->straggled, 0);
+    atomic_init(&pool->solo_ns, SOLO_MIN_NS);
     pool->threads = threads > 0 ? threads : 1;
     crew *c = NULL;
     if (pool->threads > 1) {
@@ -392,6 +402,22 @@ static int try_lock(pyd_threadpool *pool, pid_t self) {
     }
 }
 
+/* A straggler at time `now` (the pool's lock held): the second within the window starts a
+ * fallback to the caller alone (see STRAGGLER_NS). */
+static void straggler(pyd_threadpool *pool, uint64_t now) {
+    const uint64_t last = atomic_load_explicit(&pool->straggled, memory_order_relaxed);
+    atomic_store_explicit(&pool->straggled, now, memory_order_relaxed);
+    uint64_t length = atomic_load_explicit(&pool->solo_ns, memory_order_relaxed);
+    if (last == 0 || now - last > CALM_NS) {
+        length = SOLO_MIN_NS;
+    }
+    if (last != 0 && now - last <= STRAGGLER_WINDOW_NS) {
+        atomic_store_explicit(&pool->solo_until, now + length, memory_order_relaxed);
+        length = 2 * length < SOLO_MAX_NS ? 2 * length : SOLO_MAX_NS;
+    }
+    atomic_store_explicit(&pool->solo_ns, length, memory_order_relaxed);
+}
+
 static void run_alone(pyd_task_fn fn, void *context, size_t items) {
     for (size_t i = 0; i < items; i++) {
         fn(context, 0, i);
@@ -417,6 +443,8 @@ void pyd_threadpool_parallelize(pyd_threadpool *pool, pyd_task_fn fn, void *cont
         c = crew_create(pool->threads - 1, self);
         atomic_store(&pool->crew, c);
         atomic_store_explicit(&pool->solo_until, 0, memory_order_relaxed); /* a new process */
+        atomic_store_explicit(&pool->straggled, 0, memory_order_relaxed);
+        atomic_store_explicit(&pool->solo_ns, SOLO_MIN_NS, memory_order_relaxed);
     }
     const uint64_t start = c != NULL && c->workers > 0 ? now_ns() : 0;
     if (c == NULL || c->workers == 0 ||
@@ -439,7 +467,7 @@ void pyd_threadpool_parallelize(pyd_threadpool *pool, pyd_task_fn fn, void *cont
         await_done(c, (uint32_t)items);
         const uint64_t end = now_ns(), waited = end - out_of_items;
         if (mine > 0 && waited > STRAGGLER_NS && waited > 3 * ((out_of_items - start) / mine)) {
-            atomic_store_explicit(&pool->solo_until, end + SOLO_NS, memory_order_relaxed);
+            straggler(pool, end);
         }
     }
     atomic_store_explicit(&pool->owner, 0, memory_order_release);

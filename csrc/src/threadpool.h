@@ -12,10 +12,11 @@
  * sleeps on a futex (Linux) or a condition variable (elsewhere); the caller waits for the last
  * items the same way. No thread spins for long on a core that another thread needs. On a busy
  * machine a worker can be descheduled while it holds an item, and the caller then waits a whole
- * time slice for it: when a wait lasts over a millisecond and three times the caller's own items,
- * the pool runs its jobs on the caller alone for 200 ms, then tries every thread again (so two
- * threads are not slower than one beside a busy process per core). The items and the results
- * are the same either way.
+ * time slice for it: when such a wait (over a millisecond and three times the caller's own
+ * items) comes twice within 100 ms, the pool runs its jobs on the caller alone for 25 ms, then
+ * tries every thread again, the next fallback twice as long (up to 400 ms) while the stragglers
+ * keep coming (so two threads are not slower than one beside a busy process per core). The items
+ * and the results are the same either way.
  *
  * Ownership: the model owns one pool, created at load with the model's thread count, and every
  * inference on the model uses it (see internal.h). One job runs on a pool at a time: a caller that

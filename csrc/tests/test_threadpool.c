@@ -517,8 +517,9 @@ static void test_pthread_create_failure(void) {
 }
 
 /* A job whose item on a worker sleeps (a worker the OS descheduled while it held an item): the
- * caller, out of items, waits for it, and the pool runs its next jobs on the caller alone for a
- * while (threadpool.c, SOLO_NS), then on every thread again. */
+ * caller, out of items, waits for it; the second such wait within 100 ms makes the pool run its
+ * next jobs on the caller alone for a while (threadpool.c, SOLO_MIN_NS), then on every thread
+ * again. */
 typedef struct straggler_job {
     _Atomic int worker_started;
     _Atomic uint32_t on_worker;
@@ -529,7 +530,7 @@ static void straggler_item(void *context, uint32_t thread, size_t item) {
     straggler_job *j = context;
     if (thread != 0) {
         atomic_store(&j->worker_started, 1);
-        const struct timespec pause = {0, 100 * 1000 * 1000};
+        const struct timespec pause = {0, 40 * 1000 * 1000};
         nanosleep(&pause, NULL);
         return;
     }
@@ -558,6 +559,14 @@ static void test_busy_machine_falls_back_to_the_caller(void) {
         return;
     }
     straggler_job j = {0, 0};
+    pyd_threadpool_parallelize(pool, straggler_item, &j, 2);
+    CHECK(atomic_load(&j.worker_started));
+    /* One straggler alone is not a busy machine: the workers still run. */
+    pyd_threadpool_parallelize(pool, where_item, &j, 64);
+    CHECK_MSG(atomic_load(&j.on_worker) > 0, "after one straggler, no item ran on a worker");
+    /* A second within 100 ms is. */
+    atomic_store(&j.worker_started, 0);
+    atomic_store(&j.on_worker, 0);
     pyd_threadpool_parallelize(pool, straggler_item, &j, 2);
     CHECK(atomic_load(&j.worker_started));
     /* Right after: every item on the caller. */
