@@ -148,6 +148,57 @@ static int chain_entry(pydnet_model *m, const char *name, size_t name_length, co
     return 1;
 }
 
+/* A layer's entry of the plan (`entry` bytes at `at`, its name the first name_length): sets
+ * chosen[i] for its tensor i, or fails. */
+static pydnet_status plan_layer(const pydnet_model *m, const char *at, size_t entry,
+                                size_t name_length, const char *value, size_t value_length,
+                                const pyd_tensor *list, size_t count, int32_t *chosen,
+                                pydnet_error *error) {
+    size_t found = count;
+    for (size_t i = 0; i < count && found == count; i++) {
+        if (list[i].kind == PYD_TENSOR_CONV_WEIGHT) {
+            char name[32];
+            pyd_conv_layer_name(m, list[i].conv, name, sizeof name);
+            if (strlen(name) == name_length && memcmp(name, at, name_length) == 0) {
+                found = i;
+            }
+        }
+    }
+    if (found == count) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                             "plan entry '%.*s': this model has no 3x3 convolution layer "
+                             "or chain '%.*s' (pydnet_get_plan lists the layers)",
+                             (int)(entry < 64 ? entry : 64), at, (int)name_length, at);
+    }
+    int32_t algorithm = -1;
+    static const pyd_conv_algorithm algorithms[] = {PYD_CONV_ALGORITHM_IM2COL,
+                                                    PYD_CONV_ALGORITHM_WINOGRAD_F4,
+                                                    PYD_CONV_ALGORITHM_WINOGRAD_F6};
+    for (size_t a = 0; a < 3; a++) {
+        const char *n = algorithm_name(algorithms[a]);
+        if (value_length == strlen(n) && memcmp(value, n, value_length) == 0) {
+            algorithm = (int32_t)algorithms[a];
+        }
+    }
+    if (algorithm < 0) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                             "plan entry '%.*s': the algorithm must be im2col, winograd4 or "
+                             "winograd6",
+                             (int)(entry < 64 ? entry : 64), at);
+    }
+    if (chosen[found] >= 0) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                             "plan names layer '%.*s' twice", (int)name_length, at);
+    }
+    if (list[found].conv->stride != 1 && algorithm != PYD_CONV_ALGORITHM_IM2COL) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                             "plan entry '%.*s': a stride-2 layer runs im2col only",
+                             (int)(entry < 64 ? entry : 64), at);
+    }
+    chosen[found] = algorithm;
+    return PYDNET_OK;
+}
+
 /* Parses a plan (pydnet_options.plan) against the model's layers, list[0 .. count): chosen[i]
  * becomes the algorithm of the conv layer of tensor i that the plan names, else -1; the chains
  * it names get their band in the model (encoder_band, decoder_band). */
@@ -196,58 +247,13 @@ static pydnet_status parse_plan(pydnet_model *m, const char *plan, const pyd_ten
                                      "plan names chain '%.*s' twice", (int)name_length, at);
             }
             *band = rows;
-            at += entry;
-            if (*at == ',') {
-                at++;
-                if (*at == '\0') {
-                    return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
-                                         "the plan ends in a comma");
-                }
-            }
-            continue;
-        }
-        size_t found = count;
-        for (size_t i = 0; i < count && found == count; i++) {
-            if (list[i].kind == PYD_TENSOR_CONV_WEIGHT) {
-                char name[32];
-                pyd_conv_layer_name(m, list[i].conv, name, sizeof name);
-                if (strlen(name) == name_length && memcmp(name, at, name_length) == 0) {
-                    found = i;
-                }
+        } else {
+            const pydnet_status layer = plan_layer(m, at, entry, name_length, value,
+                                                   value_length, list, count, chosen, error);
+            if (layer != PYDNET_OK) {
+                return layer;
             }
         }
-        if (found == count) {
-            return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
-                                 "plan entry '%.*s': this model has no 3x3 convolution layer "
-                                 "or chain '%.*s' (pydnet_get_plan lists the layers)",
-                                 (int)(entry < 64 ? entry : 64), at, (int)name_length, at);
-        }
-        int32_t algorithm = -1;
-        static const pyd_conv_algorithm algorithms[] = {PYD_CONV_ALGORITHM_IM2COL,
-                                                        PYD_CONV_ALGORITHM_WINOGRAD_F4,
-                                                        PYD_CONV_ALGORITHM_WINOGRAD_F6};
-        for (size_t a = 0; a < 3; a++) {
-            const char *n = algorithm_name(algorithms[a]);
-            if (value_length == strlen(n) && memcmp(value, n, value_length) == 0) {
-                algorithm = (int32_t)algorithms[a];
-            }
-        }
-        if (algorithm < 0) {
-            return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
-                                 "plan entry '%.*s': the algorithm must be im2col, winograd4 or "
-                                 "winograd6",
-                                 (int)(entry < 64 ? entry : 64), at);
-        }
-        if (chosen[found] >= 0) {
-            return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
-                                 "plan names layer '%.*s' twice", (int)name_length, at);
-        }
-        if (list[found].conv->stride != 1 && algorithm != PYD_CONV_ALGORITHM_IM2COL) {
-            return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
-                                 "plan entry '%.*s': a stride-2 layer runs im2col only",
-                                 (int)(entry < 64 ? entry : 64), at);
-        }
-        chosen[found] = algorithm;
         at += entry;
         if (*at == ',') {
             at++;
