@@ -230,8 +230,8 @@ class Model:
 
     @property
     def plan(self) -> str:
-        """The algorithm of every 3x3 convolution layer, as a plan string: load(..., plan=...)
-        takes it back."""
+        """The algorithm of every 3x3 convolution layer, and the band of every chain that a plan
+        set, as a plan string: load(..., plan=...) takes it back."""
         buffer = ffi.new("char[]", lib.PYDNET_PLAN_SIZE)
         lib.pydnet_get_plan(self._handle, buffer, lib.PYDNET_PLAN_SIZE)
         return ffi.string(buffer).decode()

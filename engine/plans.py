@@ -1,11 +1,12 @@
 """The plan of this machine: which algorithm runs each layer fastest on this CPU, measured once
 by the C library (pydnet_measure_plan, a few seconds) and cached.
 
-A plan is a string of ``name=algorithm`` entries (see pydnet_options.plan in pydnet.h). The
-cache holds one small text file a (weights, CPU, ISA, thread count, network size, library
-version): ``plans/<key>.txt`` in the model cache folder (``$PYDNET_CACHE``, see
-pydnet_engine.files.cache_dir). A cached plan that the library refuses (a damaged file) is measured
-again; a cache that cannot be written costs a new measurement on the next load, nothing else.
+A plan is a string of ``name=algorithm`` and ``chain=rows<n>`` entries (see pydnet_options.plan
+in pydnet.h). The cache holds one small text file per weights, CPU, ISA, thread count, network
+size and library version: ``plans/<key>.txt`` in the model cache folder (``$PYDNET_CACHE``, see
+pydnet_engine.files.cache_dir). A cached plan that the library refuses (a damaged file) is
+measured again; a cache that cannot be written costs a new measurement on the next load, nothing
+else.
 """
 
 from __future__ import annotations
