@@ -75,7 +75,7 @@ def plan_cache_path(data: bytes, threads: int, isa: str, size: tuple[int, int]) 
     return cache_dir() / "plans" / f"{key.hexdigest()[:32]}.txt"
 
 
-def measure_plan(data: Any, options: Any, size: tuple[int, int], rounds: int = 3) -> str:
+def measure_plan(data: Any, options: Any, size: tuple[int, int], rounds: int = 5) -> str:
     """pydnet_measure_plan on weights `data` (bytes or a cffi buffer) with `options`."""
     plan = ffi.new("char[]", lib.PYDNET_PLAN_SIZE)
     error = ffi.new("pydnet_error *")

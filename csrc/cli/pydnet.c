@@ -363,7 +363,7 @@ static int measure_plan(const char *path, const pydnet_options *popts, int32_t n
         return fail(EXIT_FAILED, "cannot read the weights '%s'", path);
     }
     pydnet_error error;
-    const pydnet_status status = pydnet_measure_plan(data, size, popts, net_height, net_width, 3,
+    const pydnet_status status = pydnet_measure_plan(data, size, popts, net_height, net_width, 5,
                                                      plan, PYDNET_PLAN_SIZE, &error);
     free(data);
     if (status != PYDNET_OK) {

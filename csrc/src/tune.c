@@ -13,9 +13,10 @@
 
 #define MAX_CANDIDATES 4
 /* A candidate replaces the library's rule (plan.c, prepack.c) only if it takes less than this
- * share of the rule's time: on a noisy machine a plain minimum flips on noise, and the rule is
- * right more often than not. */
+ * share of the rule's time in most rounds, each round comparing passes run minutes apart at most:
+ * on a noisy machine a plain minimum flips on noise, and the rule is right more often than not. */
 #define MARGIN 0.97
+#define MAX_ROUNDS 100
 #define MAX_ROWS 128    /* more than the deepest pass's steps */
 #define MAX_CHAINS 12   /* an encoder level and a decoder a level */
 
@@ -28,7 +29,8 @@ typedef struct measurement {
     pydnet_workspace *workspace[MAX_CANDIDATES];
     pydnet_layer_profile rows[MAX_CANDIDATES][MAX_ROWS];
     double best[MAX_CANDIDATES][MAX_ROWS];  /* the least of the rounds' medians, ms */
-    int32_t row_count;
+    double (*times)[MAX_CANDIDATES][MAX_ROWS]; /* [round]: each round's medians, ms */
+    int32_t row_count, rounds;
 } measurement;
 
 static void release(measurement *t) {
@@ -77,10 +79,41 @@ static pydnet_status time_rows(measurement *t, const float *image, int32_t heigh
             for (int32_t l = 0; l < count; l++) {
                 const double ms = t->rows[c][l].median_ms;
                 t->best[c][l] = ms < t->best[c][l] ? ms : t->best[c][l];
+                t->times[r][c][l] = ms;
             }
         }
     }
+    t->rounds = rounds;
     return PYDNET_OK;
+}
+
+/* The time of candidate c's rows that `member` accepts (all of them: NULL) in round r, or of
+ * them all over the rounds' least (r < 0); *members counts them. */
+typedef int member_fn(const pydnet_layer_profile *row, const void *context);
+
+static double rows_ms(const measurement *t, int r, int c, member_fn *member, const void *context,
+                      int32_t only, int32_t *members) {
+    double sum = 0.0;
+    *members = 0;
+    for (int32_t l = only >= 0 ? only : 0; l < (only >= 0 ? only + 1 : t->row_count); l++) {
+        if (member == NULL || member(&t->rows[c][l], context)) {
+            sum += r < 0 ? t->best[c][l] : t->times[r][c][l];
+            (*members)++;
+        }
+    }
+    return sum;
+}
+
+/* 1 if candidate c beats candidate `ruled` by the margin in most rounds, on the rows chosen. */
+static int beats(const measurement *t, int c, int ruled, member_fn *member, const void *context,
+                 int32_t only) {
+    int32_t wins = 0, n = 0;
+    for (int r = 0; r < t->rounds; r++) {
+        const double mine = rows_ms(t, r, c, member, context, only, &n);
+        const double rule = rows_ms(t, r, ruled, member, context, only, &n);
+        wins += n > 0 && mine < MARGIN * rule;
+    }
+    return 2 * wins > t->rounds;
 }
 
 /* Appends ",name=value" (no comma first) to plan; -1 if it does not fit. */
@@ -174,6 +207,12 @@ static int32_t find_chains(const pydnet_layer_profile *rows, int32_t count, chai
     return n;
 }
 
+/* A row of chain `context` (its name) that ran band-fused. */
+static int chain_member(const pydnet_layer_profile *row, const void *context) {
+    const char *name = context;
+    return strncmp(row->name, name, strlen(name)) == 0 && strstr(row->kernel, ", band ") != NULL;
+}
+
 pydnet_status pydnet_measure_plan(const void *data, size_t size, const pydnet_options *options,
                                   int32_t net_height, int32_t net_width, int32_t rounds,
                                   char *plan, size_t plan_size, pydnet_error *error) {
@@ -183,9 +222,9 @@ pydnet_status pydnet_measure_plan(const void *data, size_t size, const pydnet_op
                              PYDNET_PLAN_SIZE);
     }
     plan[0] = '\0';
-    if (rounds < 1 || rounds > 100) {
+    if (rounds < 1 || rounds > MAX_ROUNDS) {
         return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
-                             "rounds is %d; use 1..100 (3 is enough on an idle machine)",
+                             "rounds is %d; use 1..100 (5 for a shared machine)",
                              (int)rounds);
     }
     pydnet_options opts;
@@ -198,7 +237,13 @@ pydnet_status pydnet_measure_plan(const void *data, size_t size, const pydnet_op
     chain *chains = calloc(MAX_CHAINS, sizeof *chains);
     char *trial = malloc(PYDNET_PLAN_SIZE), *rule = malloc(PYDNET_PLAN_SIZE);
     float *image = NULL;
-    if (t == NULL || chains == NULL || trial == NULL || rule == NULL) {
+    if (t != NULL) {
+        t->times = malloc((size_t)rounds * sizeof *t->times);
+    }
+    if (t == NULL || t->times == NULL || chains == NULL || trial == NULL || rule == NULL) {
+        if (t != NULL) {
+            free(t->times);
+        }
         free(t);
         free(chains);
         free(trial);
@@ -257,7 +302,8 @@ pydnet_status pydnet_measure_plan(const void *data, size_t size, const pydnet_op
         const int ruled = rule_algorithm(rule, f4->name);
         int best = ruled;
         for (int c = 0; c < 3; c++) {
-            if (t->best[c][l] < MARGIN * t->best[ruled][l] && t->best[c][l] < t->best[best][l]) {
+            if (c != ruled && beats(t, c, ruled, NULL, NULL, l) &&
+                t->best[c][l] < t->best[best][l]) {
                 best = c;
             }
         }
@@ -313,24 +359,15 @@ pydnet_status pydnet_measure_plan(const void *data, size_t size, const pydnet_op
         for (int32_t k = 0; k < chain_count && status == PYDNET_OK; k++) {
             /* the chain's time: its members' rows */
             const chain *ch = &chains[k];
-            double least = HUGE_VAL, ruled = HUGE_VAL; /* bands[0] is the rule's */
-            int32_t best = ch->bands[0];
-            for (int c = 0; c < ch->count; c++) {
-                double sum = 0.0;
-                int32_t members = 0;
-                for (int32_t l = 0; l < t->row_count; l++) {
-                    if (strncmp(t->rows[c][l].name, ch->name, strlen(ch->name)) == 0 &&
-                        strstr(t->rows[c][l].kernel, ", band ") != NULL) {
-                        sum += t->best[c][l];
-                        members++;
-                    }
-                }
-                if (c == 0) {
-                    ruled = members > 0 ? sum : HUGE_VAL;
-                }
-                if (members > 0 && sum < least && (c == 0 || sum < MARGIN * ruled)) {
-                    least = sum;
+            int32_t best = ch->bands[0], n = 0, best_c = 0;
+            for (int c = 1; c < ch->count; c++) {
+                const double mine = rows_ms(t, -1, c, chain_member, ch->name, -1, &n);
+                int32_t m0 = 0;
+                const double least = rows_ms(t, -1, best_c, chain_member, ch->name, -1, &m0);
+                if (n > 0 && m0 > 0 && beats(t, c, 0, chain_member, ch->name, -1) &&
+                    mine < least) {
                     best = ch->bands[c];
+                    best_c = c;
                 }
             }
             char value[16];
@@ -345,6 +382,7 @@ pydnet_status pydnet_measure_plan(const void *data, size_t size, const pydnet_op
         plan[0] = '\0';
     }
     free(image);
+    free(t->times);
     free(t);
     free(chains);
     free(trial);
