@@ -3,7 +3,7 @@
  * spell of a shared machine falls on every candidate alike. First the algorithm of every
  * stride-1 layer (one model per algorithm, each layer taking the fastest), then, with those
  * algorithms, the band height of every band-fused chain (one model per band candidate); each
- * keeps the library's own rule unless another candidate beats it by MARGIN. */
+ * keeps the library's own rule unless another candidate beats it by MARGIN in most rounds. */
 #include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -13,8 +13,8 @@
 
 #define MAX_CANDIDATES 4
 /* A candidate replaces the library's rule (plan.c, prepack.c) only if it takes less than this
- * share of the rule's time in most rounds, each round comparing passes run minutes apart at most:
- * on a noisy machine a plain minimum flips on noise, and the rule is right more often than not. */
+ * share of the rule's time in most rounds, each round comparing passes run seconds apart: on a
+ * noisy machine a plain minimum flips on noise, and the rule is right more often than not. */
 #define MARGIN 0.97
 #define MAX_ROUNDS 100
 #define MAX_ROWS 128    /* more than the deepest pass's steps */
@@ -87,8 +87,9 @@ static pydnet_status time_rows(measurement *t, const float *image, int32_t heigh
     return PYDNET_OK;
 }
 
-/* The time of candidate c's rows that `member` accepts (all of them: NULL) in round r, or of
- * them all over the rounds' least (r < 0); *members counts them. */
+/* The time of candidate c's rows that `member` accepts (all of them: NULL), row `only` alone
+ * if it is not negative, in round r, or the sum of their least over the rounds (r < 0);
+ * *members counts them. */
 typedef int member_fn(const pydnet_layer_profile *row, const void *context);
 
 static double rows_ms(const measurement *t, int r, int c, member_fn *member, const void *context,
