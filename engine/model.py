@@ -525,27 +525,6 @@ def _options(threads: Any, isa: Any, conv: Any, plan: Any = None) -> tuple[Any, 
     return options, text
 
 
-def _measured_plan(data: Any, threads: Any, isa: Any, conv: Any) -> str:
-    """The plan of this machine for weights `data`: from the cache if a valid one is there,
-    else measured (and cached)."""
-    options, _ = _options(threads, isa, conv)
-    path = plan_cache_path(bytes(data), options.threads, ISAS[options.isa], (0, 0))
-    cached = read_cached(path)
-    if cached is not None:
-        check, _text = _options(threads, isa, conv, cached)
-        out = ffi.new("pydnet_model **")
-        error = ffi.new("pydnet_error *")
-        with ffi.from_buffer(data) as buffer:
-            status = lib.pydnet_load_from_memory(buffer, ffi.sizeof(buffer), check, out, error)
-        if status == lib.PYDNET_OK:
-            lib.pydnet_free(out[0])
-            return cached
-        # else a damaged cache file: measured again below, then replaced
-    plan = measure_plan(data, options, (0, 0))
-    write_cached(path, plan)
-    return plan
-
-
 def load(
     path: str | os.PathLike[str],
     threads: int | None = None,
@@ -598,13 +577,31 @@ def load_bytes(
     if isinstance(data, memoryview) and not data.c_contiguous:
         data = data.tobytes()  # its bytes in order: what a contiguous view would hold
     if plan == MEASURE:
-        _options(threads, isa, conv)  # bad arguments fail before any measurement
-        plan = _measured_plan(data, threads, isa, conv)
+        # The plan of this machine: cached, else measured and cached. Bad arguments fail here,
+        # before any measurement.
+        options, _ = _options(threads, isa, conv)
+        path = plan_cache_path(bytes(data), options.threads, ISAS[options.isa], (0, 0))
+        cached = read_cached(path)
+        if cached is not None:
+            with_plan, _text = _options(threads, isa, conv, cached)
+            status, out, error = _load_memory(data, with_plan)
+            # the arguments are valid, so INVALID_ARGUMENT is the plan: a damaged cache file,
+            # measured again below and replaced
+            if status != lib.PYDNET_ERROR_INVALID_ARGUMENT:
+                return _finish_load(status, out, error, source)
+        plan = measure_plan(data, options, (0, 0))
+        write_cached(path, plan)
     options, _plan = _options(threads, isa, conv, plan)
+    status, out, error = _load_memory(data, options)
+    return _finish_load(status, out, error, source)
+
+
+def _load_memory(data: Any, options: Any) -> tuple[int, Any, Any]:
+    """pydnet_load_from_memory on `data`: its status, model pointer and error."""
     out = ffi.new("pydnet_model **")
     error = ffi.new("pydnet_error *")
     # Released on return, so no buffer export of `data` outlives the call (not even through a
     # traceback that keeps this frame).
     with ffi.from_buffer(data) as buffer:
         status = lib.pydnet_load_from_memory(buffer, ffi.sizeof(buffer), options, out, error)
-    return _finish_load(status, out, error, source)
+    return status, out, error

@@ -150,7 +150,11 @@ typedef struct chain {
     int32_t bands[MAX_CANDIDATES], count;
 } chain;
 
-static int32_t gcd(int32_t a, int32_t b) { return b == 0 ? a : gcd(b, a % b); }
+/* A row of chain `context` (its name) that ran band-fused. */
+static int chain_member(const pydnet_layer_profile *row, const void *context) {
+    const char *name = context;
+    return strncmp(row->name, name, strlen(name)) == 0 && strstr(row->kernel, ", band ") != NULL;
+}
 
 /* The chains of a profile's rows (the fused ones show ", band N" in their kernel) and their
  * candidate bands: the rule's (plan.c), then multiples of the chain's tile (every member's
@@ -179,16 +183,12 @@ static int32_t find_chains(const pydnet_layer_profile *rows, int32_t count, chai
         }
         chain *c = &chains[n++];
         snprintf(c->name, sizeof c->name, "%s", name);
-        int32_t tile = 1;
-        for (int32_t j = l; j < count && strstr(rows[j].kernel, ", band ") != NULL; j++) {
-            if (strncmp(rows[j].name, name, strlen(name)) != 0) {
-                break;
-            }
-            const int32_t t = strstr(rows[j].kernel, "F6") != NULL   ? 6
-                              : strstr(rows[j].kernel, "F4") != NULL ? 4
-                                                                     : 1;
-            tile = tile / gcd(tile, t) * t;
+        int f4 = 0, f6 = 0; /* the members' Winograd tiles: 12 rows cover both */
+        for (int32_t j = l; j < count && chain_member(&rows[j], name); j++) {
+            f4 |= strstr(rows[j].kernel, "F4") != NULL;
+            f6 |= strstr(rows[j].kernel, "F6") != NULL;
         }
+        const int32_t tile = f4 && f6 ? 12 : f6 ? 6 : f4 ? 4 : 1;
         const int32_t rule = atoi(band + strlen(", band "));
         const int32_t least = (4 + tile - 1) / tile, most = rows[l].height / 4 / tile;
         c->bands[0] = rule;
@@ -206,12 +206,6 @@ static int32_t find_chains(const pydnet_layer_profile *rows, int32_t count, chai
         }
     }
     return n;
-}
-
-/* A row of chain `context` (its name) that ran band-fused. */
-static int chain_member(const pydnet_layer_profile *row, const void *context) {
-    const char *name = context;
-    return strncmp(row->name, name, strlen(name)) == 0 && strstr(row->kernel, ", band ") != NULL;
 }
 
 pydnet_status pydnet_measure_plan(const void *data, size_t size, const pydnet_options *options,
@@ -360,15 +354,13 @@ pydnet_status pydnet_measure_plan(const void *data, size_t size, const pydnet_op
         for (int32_t k = 0; k < chain_count && status == PYDNET_OK; k++) {
             /* the chain's time: its members' rows */
             const chain *ch = &chains[k];
-            int32_t best = ch->bands[0], n = 0, best_c = 0;
+            int32_t best = ch->bands[0], n = 0;
+            double least = rows_ms(t, -1, 0, chain_member, ch->name, -1, &n);
             for (int c = 1; c < ch->count; c++) {
                 const double mine = rows_ms(t, -1, c, chain_member, ch->name, -1, &n);
-                int32_t m0 = 0;
-                const double least = rows_ms(t, -1, best_c, chain_member, ch->name, -1, &m0);
-                if (n > 0 && m0 > 0 && beats(t, c, 0, chain_member, ch->name, -1) &&
-                    mine < least) {
+                if (n > 0 && mine < least && beats(t, c, 0, chain_member, ch->name, -1)) {
                     best = ch->bands[c];
-                    best_c = c;
+                    least = mine;
                 }
             }
             char value[16];
