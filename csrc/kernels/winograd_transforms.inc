@@ -25,6 +25,16 @@
 #define CAT(a, b) CAT_(a, b)
 #define NAME(name) CAT(name, PYD_WINO_SUFFIX)
 
+/* The per-tile helpers must be inlined: a call would leave them generic in the bounds and the
+ * activation, and GCC does not clear the upper halves of the AVX registers around calls to local
+ * functions that take vectors, which made the SSE code running after a layer (the sigmoid head)
+ * 25x slower on Zen 2. */
+#if defined(__GNUC__)
+#define TILE_INLINE static inline __attribute__((always_inline))
+#else
+#define TILE_INLINE static inline
+#endif
+
 /* w = B^T d for F(4,3): six inputs, six outputs. */
 static inline void bt4_1d(const VEC d[6], VEC w[6]) {
     const VEC t1 = VFMAS(d[4], d[2], -4.0f), t2 = VFMAS(d[3], d[1], -4.0f);
@@ -107,93 +117,140 @@ static inline void store_n(float *p, VEC v, size_t n) {
 #endif
 }
 
+/* One tile's input transform, VL channels: d[i][j] = VLOAD(src + i * rs + j * ps), and
+ * frequency (i, j) stored n lanes wide at dst + (i * A + j) * ld. Straight-line code on
+ * compile-time A, so that the loads and the (L1-resident) spill of the column pass are all there
+ * is besides the arithmetic; every bound is checked by the caller. */
+#define DEFINE_INPUT_TILE(A, BT1D)                                                                \
+    TILE_INLINE void input_tile##A(const float *src, ptrdiff_t rs, ptrdiff_t ps, float *dst,      \
+                                   size_t ld, size_t n) {                                         \
+        VEC tmp[A][A];                                                                            \
+        for (int j = 0; j < (A); j++) { /* columns: tmp[.][j] = B^T d[.][j] */                    \
+            VEC d[A], w[A];                                                                       \
+            for (int i = 0; i < (A); i++) d[i] = VLOAD(src + i * rs + j * ps);                    \
+            BT1D(d, w);                                                                           \
+            for (int i = 0; i < (A); i++) tmp[i][j] = w[i];                                       \
+        }                                                                                         \
+        for (int i = 0; i < (A); i++) { /* rows: v[i][.] = tmp[i][.] B */                         \
+            VEC w[A];                                                                             \
+            BT1D(tmp[i], w);                                                                      \
+            for (int j = 0; j < (A); j++) store_n(dst + (size_t)(i * (A) + j) * ld, w[j], n);     \
+        }                                                                                         \
+    }
+
 /* Input transform of tiles [first, first + count) into v, tile-major: tile t's alpha^2
  * frequencies of cin floats from v + t * ld; tiles up to `rows` get zeros so that whole
- * micro-kernel tiles read defined values. */
+ * micro-kernel tiles read defined values. A tile wholly inside the input is read in place (all
+ * but the last chunk of a channel count that is no multiple of VL); any other is first copied,
+ * VL channels at a time, into a zero-padded patch. The shape's fields are read into locals once:
+ * the vector stores may alias anything, which would make the compiler reload them. */
 #define DEFINE_INPUT(M, A, BT1D)                                                                  \
+    DEFINE_INPUT_TILE(A, BT1D)                                                                    \
     void NAME(pyd_wino##M##_input)(const pyd_conv3x3_shape *s, const float *input, size_t first,  \
                                    size_t count, size_t rows, size_t ld, int32_t tiles_x,         \
                                    float *v) {                                                    \
         const size_t cin = (size_t)s->in_channels;                                                \
-        const size_t pixel = (size_t)s->in_stride, row = (size_t)s->in_width * pixel;             \
+        const int32_t height = s->in_height, width = s->in_width;                                 \
+        const int32_t pad_top = s->pad_top, pad_left = s->pad_left;                               \
+        const ptrdiff_t ps = (ptrdiff_t)s->in_stride, rs = (ptrdiff_t)width * ps;                 \
         for (size_t t = count; t < rows; t++) {                                                   \
             memset(v + t * ld, 0, (size_t)(A) * (A) * cin * sizeof(float));                       \
         }                                                                                         \
         for (size_t t = 0; t < count; t++) {                                                      \
             const int32_t tile = (int32_t)(first + t);                                            \
-            const int32_t y0 = tile / tiles_x * (M) - s->pad_top;                                 \
-            const int32_t x0 = tile % tiles_x * (M) - s->pad_left;                                \
-            const int inside = y0 >= 0 && x0 >= 0 && y0 + (A) <= s->in_height &&                  \
-                               x0 + (A) <= s->in_width;                                           \
-            /* an offset, not a pointer: the tile's corner may lie outside the input */           \
-            const ptrdiff_t base = (ptrdiff_t)y0 * (ptrdiff_t)row + (ptrdiff_t)x0 * (ptrdiff_t)pixel;\
-            for (size_t c0 = 0; c0 < cin; c0 += VL) {                                             \
+            const int32_t y0 = tile / tiles_x * (M) - pad_top;                                    \
+            const int32_t x0 = tile % tiles_x * (M) - pad_left;                                   \
+            const int inside = y0 >= 0 && x0 >= 0 && y0 + (A) <= height && x0 + (A) <= width;     \
+            float *dst = v + t * ld;                                                              \
+            size_t c0 = 0;                                                                        \
+            if (inside) {                                                                         \
+                const float *src = input + (ptrdiff_t)y0 * rs + (ptrdiff_t)x0 * ps;               \
+                for (; c0 + VL <= cin; c0 += VL) {                                                \
+                    input_tile##A(src + c0, rs, ps, dst + c0, cin, VL);                           \
+                }                                                                                 \
+            }                                                                                     \
+            for (; c0 < cin; c0 += VL) {                                                          \
                 const size_t n = cin - c0 < VL ? cin - c0 : VL;                                   \
-                VEC tmp[A][A];                                                                    \
-                for (int j = 0; j < (A); j++) { /* columns: w[.][j] = B^T d[.][j] */              \
-                    VEC d[A], w[A];                                                               \
-                    for (int i = 0; i < (A); i++) {                                               \
-                        const int32_t iy = y0 + i, ix = x0 + j;                                   \
-                        if (inside || (iy >= 0 && iy < s->in_height && ix >= 0 &&                 \
-                                       ix < s->in_width)) {                                       \
-                            d[i] = load_n(input + base + (ptrdiff_t)i * (ptrdiff_t)row +          \
-                                              (ptrdiff_t)j * (ptrdiff_t)pixel + (ptrdiff_t)c0,    \
-                                          n);                                                     \
-                        } else {                                                                  \
-                            d[i] = VZERO();                                                       \
-                        }                                                                         \
-                    }                                                                             \
-                    BT1D(d, w);                                                                   \
-                    for (int i = 0; i < (A); i++) tmp[i][j] = w[i];                               \
-                }                                                                                 \
-                for (int i = 0; i < (A); i++) { /* rows: v[i][.] = tmp[i][.] B */                 \
-                    VEC w[A];                                                                     \
-                    BT1D(tmp[i], w);                                                              \
+                float patch[(A) * (A) * VL];                                                      \
+                for (int i = 0; i < (A); i++) {                                                   \
                     for (int j = 0; j < (A); j++) {                                               \
-                        store_n(v + t * ld + (size_t)(i * (A) + j) * cin + c0, w[j], n);          \
+                        const int32_t iy = y0 + i, ix = x0 + j;                                   \
+                        VEC d = VZERO();                                                          \
+                        if (iy >= 0 && iy < height && ix >= 0 && ix < width) {                    \
+                            /* an offset, not a pointer, until it is known to be inside */        \
+                            d = load_n(input + (ptrdiff_t)iy * rs + (ptrdiff_t)ix * ps +          \
+                                           (ptrdiff_t)c0,                                         \
+                                       n);                                                        \
+                        }                                                                         \
+                        VSTORE(patch + (i * (A) + j) * VL, d);                                    \
                     }                                                                             \
                 }                                                                                 \
+                input_tile##A(patch, (ptrdiff_t)(A) * VL, VL, dst + c0, cin, n);                  \
+            }                                                                                     \
+        }                                                                                         \
+    }
+
+/* One tile's output transform, VL channels: frequency (i, j) loaded n lanes wide from
+ * src + (i * A + j) * ldm, and output pixel (i, j) < (rows, cols), plus bias b and the
+ * activation, stored n lanes wide at dst + i * rs + j * ps. */
+#define DEFINE_OUTPUT_TILE(M, A, AT1D)                                                            \
+    TILE_INLINE void output_tile##M(const float *src, size_t ldm, VEC b, int leaky, float alpha,  \
+                                    float *dst, ptrdiff_t rs, ptrdiff_t ps, int rows, int cols,   \
+                                    size_t n) {                                                   \
+        VEC tmp[M][A];                                                                            \
+        for (int j = 0; j < (A); j++) { /* columns; lanes past cout were never written */         \
+            VEC x[A], y[M];                                                                       \
+            for (int i = 0; i < (A); i++) x[i] = load_n(src + (size_t)(i * (A) + j) * ldm, n);    \
+            AT1D(x, y);                                                                           \
+            for (int i = 0; i < (M); i++) tmp[i][j] = y[i];                                       \
+        }                                                                                         \
+        for (int i = 0; i < rows; i++) { /* rows */                                               \
+            VEC y[M];                                                                             \
+            AT1D(tmp[i], y);                                                                      \
+            for (int j = 0; j < cols; j++) {                                                      \
+                VEC r = VADD(y[j], b);                                                            \
+                if (leaky) r = VLEAKY(r, alpha);                                                  \
+                store_n(dst + i * rs + j * ps, r, n);                                             \
             }                                                                                     \
         }                                                                                         \
     }
 
 /* Output transform of m (tile-major: tile t's alpha^2 frequencies of ldm floats from m + t * ld,
  * columns past cout unwritten) for tiles [first, first + count): bias, activation, and a store
- * of the pixels inside the output. */
+ * of the pixels inside the output. Whole tiles of whole vectors take the path whose bounds and
+ * activation are constants after inlining. */
 #define DEFINE_OUTPUT(M, A, AT1D)                                                                 \
+    DEFINE_OUTPUT_TILE(M, A, AT1D)                                                                \
     void NAME(pyd_wino##M##_output)(const pyd_conv3x3_shape *s, const float *m, size_t ldm,       \
                                     size_t ld, size_t first, size_t count, int32_t tiles_x,       \
                                     const float *bias, float *output) {                           \
         const size_t cout = (size_t)s->out_channels;                                              \
+        const int32_t height = s->out_height, width = s->out_width;                               \
+        const ptrdiff_t ps = (ptrdiff_t)s->out_stride, rs = (ptrdiff_t)width * ps;                \
         const int leaky = s->activation == PYD_ACTIVATION_LEAKY_RELU;                             \
+        const float alpha = s->alpha;                                                             \
         for (size_t t = 0; t < count; t++) {                                                      \
             const int32_t tile = (int32_t)(first + t);                                            \
             const int32_t y0 = tile / tiles_x * (M), x0 = tile % tiles_x * (M);                   \
-            const int32_t rows = s->out_height - y0 < (M) ? s->out_height - y0 : (M);             \
-            const int32_t cols = s->out_width - x0 < (M) ? s->out_width - x0 : (M);               \
-            for (size_t c0 = 0; c0 < cout; c0 += VL) {                                            \
+            const int rows = height - y0 < (M) ? height - y0 : (M);                               \
+            const int cols = width - x0 < (M) ? width - x0 : (M);                                 \
+            const float *src = m + t * ld;                                                        \
+            float *dst = output + (ptrdiff_t)y0 * rs + (ptrdiff_t)x0 * ps;                        \
+            size_t c0 = 0;                                                                        \
+            if (rows == (M) && cols == (M)) {                                                     \
+                for (; c0 + VL <= cout; c0 += VL) {                                               \
+                    const VEC b = VLOAD(bias + c0);                                               \
+                    if (leaky) {                                                                  \
+                        output_tile##M(src + c0, ldm, b, 1, alpha, dst + c0, rs, ps, M, M, VL);   \
+                    } else {                                                                      \
+                        output_tile##M(src + c0, ldm, b, 0, alpha, dst + c0, rs, ps, M, M, VL);   \
+                    }                                                                             \
+                }                                                                                 \
+            }                                                                                     \
+            for (; c0 < cout; c0 += VL) {                                                         \
                 const size_t n = cout - c0 < VL ? cout - c0 : VL;                                 \
-                VEC tmp[M][A];                                                                    \
-                for (int j = 0; j < (A); j++) { /* columns */                                     \
-                    VEC x[A], y[M];                                                               \
-                    for (int i = 0; i < (A); i++) { /* lanes past cout were never written */   \
-                        x[i] = load_n(m + t * ld + (size_t)(i * (A) + j) * ldm + c0, n);          \
-                    }                                                                             \
-                    AT1D(x, y);                                                                   \
-                    for (int i = 0; i < (M); i++) tmp[i][j] = y[i];                               \
-                }                                                                                 \
-                const VEC b = load_n(bias + c0, n);                                               \
-                for (int i = 0; i < rows; i++) { /* rows */                                       \
-                    VEC y[M];                                                                     \
-                    AT1D(tmp[i], y);                                                              \
-                    float *dst = output + ((size_t)(y0 + i) * (size_t)s->out_width +             \
-                                           (size_t)x0) * (size_t)s->out_stride + c0;              \
-                    for (int j = 0; j < cols; j++) {                                              \
-                        VEC r = VADD(y[j], b);                                                    \
-                        if (leaky) r = VLEAKY(r, s->alpha);                                       \
-                        store_n(dst + (size_t)j * (size_t)s->out_stride, r, n);                   \
-                    }                                                                             \
-                }                                                                                 \
+                output_tile##M(src + c0, ldm, load_n(bias + c0, n), leaky, alpha, dst + c0, rs,   \
+                               ps, rows, cols, n);                                                \
             }                                                                                     \
         }                                                                                         \
     }
