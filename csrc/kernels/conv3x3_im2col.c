@@ -139,7 +139,16 @@ size_t pyd_conv3x3_job_init(pyd_conv3x3_job *job, int threads) {
     }
     job->panel_pixels = per_panel * mr;
     job->groups = groups;
-    return panels * groups;
+    job->head_panels = panels;
+    if (threads == 1 || groups > 1 || per_panel == 1) {
+        return panels * groups;
+    }
+    /* The threads take the tasks in order as they come free, so they finish at most one task
+     * apart: the last round of panels (one a thread) is cut into single micro-kernel tiles, as in
+     * the Winograd blocks (conv3x3_winograd.c). */
+    const size_t tail = (size_t)threads * per_panel;
+    job->head_panels = tiles > tail ? (tiles - tail) / per_panel : 0;
+    return job->head_panels + div_up(pixels - job->head_panels * job->panel_pixels, mr);
 }
 
 /* Task (panel, group): the panel's patches times the group's output channel blocks. A task of a
@@ -156,8 +165,11 @@ void pyd_conv3x3_task(void *context, uint32_t thread, size_t task) {
     const float *bias = job->packed + blocks * k * nr;
     float *scratch = job->scratch + job->scratch_stride * thread;
     const size_t panel = task / job->groups, group = task % job->groups;
-    const size_t first = panel * job->panel_pixels;
-    const size_t count = pixels - first < job->panel_pixels ? pixels - first : job->panel_pixels;
+    const size_t head = job->head_panels;
+    const size_t first = panel < head ? panel * job->panel_pixels
+                                      : head * job->panel_pixels + (panel - head) * mr;
+    const size_t size = panel < head ? job->panel_pixels : mr;
+    const size_t count = pixels - first < size ? pixels - first : size;
     const size_t ntiles = div_up(count, mr);
     im2col_panel(s, job->input, first, count, ntiles * mr, scratch);
     const size_t block_begin = blocks * group / job->groups;

@@ -105,10 +105,21 @@ size_t pyd_wino_job_init(pyd_wino_job *job, int threads) {
     const size_t share = tiles / (4 * (size_t)threads) / mr * mr;
     const size_t balanced = share > mr ? share : mr;
     job->block_tiles = balanced < nt ? balanced : nt;
-    return div_up(tiles, job->block_tiles);
+    /* The threads take the tasks in order as they come free, so they finish at most one task
+     * apart: the last round of blocks (a block a thread) is cut into single micro-kernel tiles.
+     * A band of 129 tiles in blocks of 12 ended 1.5 blocks apart on 2 threads, 7% of it. */
+    const size_t k = job->block_tiles / mr, rows = div_up(tiles, mr);
+    if (threads == 1 || k == 1) {
+        job->head_tasks = div_up(tiles, job->block_tiles);
+        return job->head_tasks;
+    }
+    const size_t tail = (size_t)threads * k; /* micro-kernel tiles */
+    job->head_tasks = rows > tail ? (rows - tail) / k : 0; /* so head_tasks * k < rows */
+    return job->head_tasks + div_up(tiles - job->head_tasks * job->block_tiles, mr);
 }
 
-/* Task b: the block of tiles b * nt .. b * nt + nt - 1 (a linear tile index). */
+/* Task b: the block of tiles b * nt .. b * nt + nt - 1 (a linear tile index) for the first
+ * head_tasks, then one micro-kernel tile of mr tiles each. */
 void pyd_wino_task(void *context, uint32_t thread, size_t task) {
     const pyd_wino_job *job = context;
     const pyd_conv3x3_shape *s = job->shape;
@@ -122,7 +133,11 @@ void pyd_wino_task(void *context, uint32_t thread, size_t task) {
     const size_t tiles = (size_t)tiles_x * div_up((size_t)s->out_height, (size_t)m);
     const size_t sv = tile_stride(a, cin), sm = tile_stride(a, ldm);
     float *v = job->scratch + job->scratch_stride * thread, *mbuf = v + nt * sv;
-    const size_t first = task * nt, count = tiles - first < nt ? tiles - first : nt;
+    const size_t first = task < job->head_tasks
+                             ? task * nt
+                             : job->head_tasks * nt + (task - job->head_tasks) * mr;
+    const size_t size = task < job->head_tasks ? nt : mr;
+    const size_t count = tiles - first < size ? tiles - first : size;
     const size_t rows = div_up(count, mr) * mr;
     job->transforms->input(s, job->input, first, count, rows, sv, tiles_x, v);
     for (size_t f = 0; f < a * a; f++) {

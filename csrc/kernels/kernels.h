@@ -197,6 +197,7 @@ typedef struct pyd_conv3x3_job {
     float *scratch;             /* pyd_conv3x3_scratch_floats a thread, scratch_stride apart */
     size_t scratch_stride;
     size_t panel_pixels, groups;    /* set by the init */
+    size_t head_panels;             /* set by the init: panels of panel_pixels, before the tail */
 } pyd_conv3x3_job;
 size_t pyd_conv3x3_job_init(pyd_conv3x3_job *job, int threads);
 void pyd_conv3x3_task(void *job, uint32_t thread, size_t task);
@@ -221,7 +222,8 @@ typedef struct pyd_wino_job {
     float *output;
     float *scratch;             /* pyd_wino_scratch_floats a thread, scratch_stride apart */
     size_t scratch_stride;
-    size_t block_tiles;         /* set by the init */
+    size_t block_tiles;         /* set by the init: tiles a block */
+    size_t head_tasks;          /* set by the init: the tasks of whole blocks, before the tail */
 } pyd_wino_job;
 size_t pyd_wino_job_init(pyd_wino_job *job, int threads);
 void pyd_wino_task(void *job, uint32_t thread, size_t task);
