@@ -338,6 +338,16 @@ def test_winograd_sweep(kernel, m, h, w):
 
 
 @pytest.mark.parametrize("m", [4, 6])
+@pytest.mark.parametrize("kernel", KERNEL_PARAMS)
+def test_winograd_blocks_and_tail(kernel, m):
+    """A layer of hundreds of tiles, so that 2 and 3 threads cut it into blocks of several
+    micro-kernel tiles and then a tail of single ones: every tile computed once, against the
+    float64 direct convolution, and the same bits at 1, 2 and 3 threads."""
+    x, wt, b = conv_case(6100 + m, 61, 100, 24, 40)
+    check_conv(kernel, x, wt, b, 1, "torch", LEAKY, 0.2, threads=(1, 2, 3), winograd=m)
+
+
+@pytest.mark.parametrize("m", [4, 6])
 def test_winograd_error_is_bounded(m):
     """The largest error of Winograd, relative to the direct-convolution tolerance, over whole
     tiles and every channel pairing: below WINOGRAD_ERROR_FACTOR, and that factor not 10x above
