@@ -107,7 +107,7 @@ size_t pyd_wino_job_init(pyd_wino_job *job, int threads) {
     job->block_tiles = balanced < nt ? balanced : nt;
     /* The threads take the tasks in order as they come free, so they finish at most one task
      * apart: the last round of blocks (a block a thread) is cut into single micro-kernel tiles.
-     * A band of 129 tiles in blocks of 12 ended 1.5 blocks apart on 2 threads, 7% of it. */
+     * A level-1 band of 129 tiles in blocks of 12 gave one of 2 threads 69 tiles, the other 60. */
     const size_t k = job->block_tiles / mr, rows = div_up(tiles, mr);
     if (threads == 1 || k == 1) {
         job->head_tasks = div_up(tiles, job->block_tiles);
