@@ -227,8 +227,9 @@ PYDNET_API size_t pydnet_get_plan(const pydnet_model *model, char *plan, size_t 
  * fastest algorithm of every stride-1 layer that a level-1 pass runs; then, with those, times
  * every chain that the pass runs band-fused with up to four band heights (the rule's among
  * them) and adds the fastest. A candidate replaces the library's own rule only if it is 3%
- * faster in most rounds (noise flips a plain minimum). Holds the model up to four times meanwhile. Load with
- * it in pydnet_options.plan; cache it per model, CPU, ISA and thread count (a few seconds).
+ * faster in most rounds and fastest over all of them (noise flips a plain minimum). Holds the
+ * model up to four times meanwhile. Load with it in pydnet_options.plan; cache it per model,
+ * CPU, ISA and thread count (a few seconds).
  * The timings are those of this process's CPU at the time of the call: a busy machine gives a
  * worse plan, never a wrong result (every plan computes the same outputs within rounding). */
 PYDNET_API pydnet_status pydnet_measure_plan(const void *data, size_t size,

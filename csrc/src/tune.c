@@ -219,8 +219,8 @@ pydnet_status pydnet_measure_plan(const void *data, size_t size, const pydnet_op
     plan[0] = '\0';
     if (rounds < 1 || rounds > MAX_ROUNDS) {
         return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
-                             "rounds is %d; use 1..100 (5 for a shared machine)",
-                             (int)rounds);
+                             "rounds is %d; use 1..%d (5 for a shared machine)", (int)rounds,
+                             MAX_ROUNDS);
     }
     pydnet_options opts;
     pydnet_options_init(&opts);
