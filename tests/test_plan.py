@@ -200,6 +200,63 @@ def test_plan_sets_the_bands_of_chains():
     assert sizes[0] < sizes[1] < sizes[2]
 
 
+def fullest_step_bytes(info, level: int, height: int, width: int) -> tuple[int, int]:
+    """The bytes of the maps live at the fullest step of a layer-by-layer pass (the encoder,
+    then the decoders from the top level down to `level`), and of all its maps together. A map
+    lives from the step that writes it to the last that reads it; the frame is read in place."""
+    levels = info.num_levels
+    maps: dict[str, int] = {}
+    steps: list[tuple[str, ...]] = []  # the maps each step reads and writes
+
+    def size(channels: int, i: int) -> int:
+        return (height >> i) * (width >> i) * channels * 4
+
+    previous: tuple[str, ...] = ()
+    for i in range(1, levels + 1):
+        c = info.encoder_channels[i - 1]
+        upsampled = info.upsampler_channels if level <= i < levels else 0
+        maps[f"conv{i}a"], maps[f"concat{i}"] = size(c, i), size(c + upsampled, i)
+        steps += [(*previous, f"conv{i}a"), (f"conv{i}a", f"concat{i}")]
+        previous = (f"concat{i}",)
+    for k in range(levels, level - 1, -1):
+        source = f"concat{k}"
+        for j, c in enumerate(info.decoder_channels):
+            maps[f"L{k}.{j}"] = size(c, k)
+            steps.append((source, f"L{k}.{j}"))
+            source = f"L{k}.{j}"
+        if k > level:
+            steps.append((source, f"concat{k - 1}"))  # the upsampler, beside the features
+    maps["head"] = size(1, level)
+    steps.append((f"L{level}.3", "head"))
+    life: dict[str, tuple[int, int]] = {}
+    for s, names in enumerate(steps):
+        for name in names:
+            first, last = life.get(name, (s, s))
+            life[name] = (min(first, s), max(last, s))
+    fullest = max(
+        sum(maps[n] for n, (a, b) in life.items() if a <= s <= b) for s in range(len(steps))
+    )
+    return fullest, sum(maps.values())
+
+
+@pytest.mark.parametrize("level", [1, 2, 3])
+def test_buffers_that_never_live_together_share_the_workspace(level):
+    """The workspace of a layer-by-layer pass is about its fullest step, not every map: at
+    least the maps live then (less would overlap two that are), at most those plus the
+    threads' scratch twice over (the layout's slack), well under all the maps together."""
+    sizes = {}
+    for threads in (1, 2):
+        model = pydnet_engine.load_bytes(
+            model_bytes(), threads=threads, plan="L1.estimator=whole,L2.estimator=whole"
+        )
+        assert band_rows(model) == {}
+        sizes[threads] = lib.pydnet_workspace_size(model._handle, level, 0, 0)
+    fullest, every = fullest_step_bytes(model.info, level, 256, 512)
+    scratch = 2 * (sizes[2] - sizes[1])  # both threads' shares
+    assert 0 < scratch < fullest / 4
+    assert fullest <= sizes[2] <= fullest + 2 * scratch < every
+
+
 def test_c_library_refuses_an_overlong_plan_itself():
     """A plan of PYDNET_PLAN_SIZE bytes or more, unterminated within that, is refused without
     reading past it."""

@@ -160,10 +160,150 @@ void pyd_band_schedule(const pyd_step *steps, int32_t count, int32_t end, int32_
     }
 }
 
+/* The buffers of a pass (regions) are laid out by their lifetimes: two that no step uses at the
+ * same time may share bytes. Until the layout, a step's `in` and `out` name a region and a byte
+ * offset inside it (ref()); pyd_make_plan turns them into workspace offsets at the end. Regions:
+ * per level its concat buffer, its conv{i}a output and its decoder's four outputs, a band region
+ * per fused group, the resized frame, the threads' scratch and the head's output. */
+#define MAX_REGIONS (6 * PYDNET_MAX_LEVELS + 2 * PYDNET_MAX_LEVELS + 3)
+#define REF_SHIFT 48
+
+typedef struct region {
+    uint64_t size;          /* bytes, a multiple of PYD_ALIGNMENT */
+    int32_t first, last;    /* the steps that use it (a group's: all of them); first > last: none */
+    uint64_t offset;
+} region;
+
+typedef struct layout {
+    int32_t count;
+    region regions[MAX_REGIONS];
+} layout;
+
+static int32_t new_region(layout *l, uint64_t bytes) {
+    region *r = &l->regions[l->count];
+    *r = (region){.size = align_up(bytes), .first = INT32_MAX, .last = -1, .offset = 0};
+    return l->count++;
+}
+
+/* Far below PYD_PLAN_INPUT and PYD_PLAN_OUTPUT: a region id takes 15 bits, an offset 48. */
+static uint64_t ref(int32_t region, uint64_t offset) {
+    return ((uint64_t)(region + 1) << REF_SHIFT) | offset;
+}
+
+static int is_ref(uint64_t where) { return where != PYD_PLAN_INPUT && where != PYD_PLAN_OUTPUT; }
+
+static region *region_of(layout *l, uint64_t where) {
+    return &l->regions[(where >> REF_SHIFT) - 1];
+}
+
+static void use(layout *l, uint64_t where, int32_t first, int32_t last) {
+    if (is_ref(where)) {
+        region *r = region_of(l, where);
+        r->first = first < r->first ? first : r->first;
+        r->last = last > r->last ? last : r->last;
+    }
+}
+
+static int lives_overlap(const region *a, const region *b) {
+    return a->first <= b->last && b->first <= a->last;
+}
+
+/* Places the used regions in `order`, each at the start of the smallest gap it fits between the
+ * regions placed before it that live at the same time, else past them. Returns the bytes of the
+ * layout. */
+static uint64_t place(layout *l, const int32_t *order, int32_t n) {
+    int32_t placed[MAX_REGIONS]; /* in offset order */
+    uint64_t total = 0;
+    for (int32_t i = 0; i < n; i++) {
+        region *r = &l->regions[order[i]];
+        uint64_t at = 0, best = UINT64_MAX, best_gap = UINT64_MAX;
+        for (int32_t j = 0; j < i; j++) {
+            const region *q = &l->regions[placed[j]];
+            if (!lives_overlap(r, q)) {
+                continue;
+            }
+            if (q->offset >= at + r->size && q->offset - at < best_gap) {
+                best = at;
+                best_gap = q->offset - at;
+            }
+            at = q->offset + q->size > at ? q->offset + q->size : at;
+        }
+        r->offset = best != UINT64_MAX ? best : at;
+        total = r->offset + r->size > total ? r->offset + r->size : total;
+        int32_t k = i;
+        for (; k > 0 && l->regions[placed[k - 1]].offset > r->offset; k--) {
+            placed[k] = placed[k - 1];
+        }
+        placed[k] = order[i];
+    }
+    return total;
+}
+
+/* Appends region i to `order` (of *n) unless it is there, keeping [from, *n) largest first. */
+static void add_in_size_order(const layout *l, int32_t *order, int32_t *n, int32_t from,
+                              int32_t i) {
+    for (int32_t j = 0; j < *n; j++) {
+        if (order[j] == i) {
+            return;
+        }
+    }
+    int32_t k = (*n)++;
+    for (; k > from && l->regions[order[k - 1]].size < l->regions[i].size; k--) {
+        order[k] = order[k - 1];
+    }
+    order[k] = i;
+}
+
+/* The offsets of the used regions by the better of the two greedy orders of Pisarchyk and Lee
+ * ("Efficient memory management for deep neural net inference", 2020): by size, the largest
+ * first; by breadth, the regions of the step with most bytes live first, then those of the
+ * next. By size alone, the threads' scratch, which lives throughout, came last at level 1 and
+ * took 0.9 MB more than the 9.4 MB that the pass holds at its fullest step. Returns the bytes of
+ * the whole layout. */
+static uint64_t lay_out(layout *l, int32_t steps) {
+    int32_t by_size[MAX_REGIONS], by_breadth[MAX_REGIONS], n = 0, m = 0;
+    for (int32_t i = 0; i < l->count; i++) {
+        if (l->regions[i].first <= l->regions[i].last) { /* else unused: a map a band replaced */
+            add_in_size_order(l, by_size, &n, 0, i);
+        }
+    }
+    uint64_t live[PYD_MAX_STEPS] = {0};
+    int32_t step_order[PYD_MAX_STEPS];
+    for (int32_t s = 0; s < steps; s++) {
+        for (int32_t i = 0; i < n; i++) {
+            const region *r = &l->regions[by_size[i]];
+            live[s] += r->first <= s && s <= r->last ? r->size : 0;
+        }
+        int32_t k = s;
+        for (; k > 0 && live[step_order[k - 1]] < live[s]; k--) {
+            step_order[k] = step_order[k - 1];
+        }
+        step_order[k] = s;
+    }
+    for (int32_t k = 0; k < steps; k++) {
+        const int32_t s = step_order[k], from = m;
+        for (int32_t i = 0; i < n; i++) {
+            const region *r = &l->regions[by_size[i]];
+            if (r->first <= s && s <= r->last) {
+                add_in_size_order(l, by_breadth, &m, from, by_size[i]);
+            }
+        }
+    }
+    const uint64_t breadth = place(l, by_breadth, m);
+    if (place(l, by_size, n) < breadth) {
+        return place(l, by_size, n); /* places again: the offsets are those of the last call */
+    }
+    return place(l, by_breadth, m);
+}
+
+static uint64_t resolve(layout *l, uint64_t where) {
+    return is_ref(where) ? region_of(l, where)->offset + (where & (((uint64_t)1 << REF_SHIFT) - 1))
+                         : where;
+}
+
 /* Makes steps [first, first + count) of p a band-fused group of `band` rows: every member but the
- * last writes a band buffer in the plan's band region, sized by running the schedule. Returns the
- * bytes of the group's buffers. */
-static uint64_t add_group(pyd_plan *p, int32_t first, int32_t count, int32_t band) {
+ * last writes a band buffer, in a region of the group's own, sized by running the schedule. */
+static void add_group(pyd_plan *p, layout *l, int32_t first, int32_t count, int32_t band) {
     pyd_step *steps = &p->steps[first];
     int32_t start[PYD_MAX_BAND_STEPS] = {0}, done[PYD_MAX_BAND_STEPS] = {0};
     int32_t rows[PYD_MAX_BAND_STEPS] = {0};
@@ -177,17 +317,18 @@ static uint64_t add_group(pyd_plan *p, int32_t first, int32_t count, int32_t ban
     }
     const int32_t g = p->group_count++;
     p->groups[g] = (pyd_band_group){first, count, band};
+    const int32_t buffers = new_region(l, 0);
     uint64_t at = 0;
     for (int32_t j = 0; j < count; j++) {
         steps[j].group = g;
         if (j + 1 < count) {
             steps[j].band_rows = rows[j];
-            steps[j].out = steps[j + 1].in = at; /* relative: pyd_make_plan adds p->bands */
+            steps[j].out = steps[j + 1].in = ref(buffers, at);
             at += align_up((uint64_t)rows[j] * (uint64_t)steps[j].out_width *
                            (uint64_t)steps[j].out_stride * sizeof(float));
         }
     }
-    return at;
+    l->regions[buffers].size = at;
 }
 
 void pyd_make_plan(const pydnet_model *m, int32_t height, int32_t width, int32_t level,
@@ -196,15 +337,15 @@ void pyd_make_plan(const pydnet_model *m, int32_t height, int32_t width, int32_t
     const pydnet_info *d = &m->info;
     const int32_t levels = d->num_levels;
     /* concat[i]: the features of level i and, beside them, the upsampled decoder output of level
-     * i + 1. temp[0] takes the conv{i}a outputs and decoder layers 0 and 2, temp[1] layers 1 and
-     * 3 and, before any decoder runs, the resized frame: each is sized by what it holds. In a
+     * i + 1. first[i]: the output of conv{i}a; decoder[i][j]: the decoder's layer j. In a
      * band-fused group (conv{i}a and conv{i}b; a decoder's four layers) every layer but the last
-     * writes a band buffer instead, in the band region after everything else, which the groups
-     * share (one runs at a time). */
-    uint64_t concat[PYDNET_MAX_LEVELS + 1];
+     * writes a band buffer instead. */
+    layout l = {0};
+    int32_t concat[PYDNET_MAX_LEVELS + 1], first[PYDNET_MAX_LEVELS + 1];
+    int32_t decoder[PYDNET_MAX_LEVELS + 1][4];
     int32_t concat_stride[PYDNET_MAX_LEVELS + 1];
     int32_t encoder_band[PYDNET_MAX_LEVELS + 1], decoder_band[PYDNET_MAX_LEVELS + 1];
-    uint64_t temp[2], temp_floats[2] = {0, 0}, scratch = 0, bands = 0, at = 0;
+    uint64_t scratch = 0;
     const uint64_t intermediate = (uint64_t)d->decoder_channels[0] + d->decoder_channels[1] +
                                   d->decoder_channels[2];
     memset(p, 0, sizeof *p);
@@ -214,32 +355,27 @@ void pyd_make_plan(const pydnet_model *m, int32_t height, int32_t width, int32_t
         const int32_t c = d->encoder_channels[i - 1];
         /* Only a level whose decoder runs, below the top, receives upsampled channels. */
         concat_stride[i] = c + (i >= level && i < levels ? d->upsampler_channels : 0);
-        concat[i] = at;
-        at += align_up(pixels * (uint64_t)concat_stride[i] * sizeof(float));
+        concat[i] = new_region(&l, pixels * (uint64_t)concat_stride[i] * sizeof(float));
+        first[i] = new_region(&l, pixels * (uint64_t)c * sizeof(float));
         const pyd_conv_layer *encoder[2] = {&m->encoder[i - 1][0], &m->encoder[i - 1][1]};
         encoder_band[i] =
             fuse ? chain_band(encoder, 2, h, w, (uint64_t)w * (uint64_t)c * sizeof(float),
                               m->encoder_band[i - 1])
                  : 0;
-        if (encoder_band[i] == 0) {
-            temp_floats[0] = max_size(temp_floats[0], pixels * (uint64_t)c);
-        }
         scratch = max_size(scratch, conv_scratch(encoder[0]));
         scratch = max_size(scratch, conv_scratch(encoder[1]));
         decoder_band[i] = 0;
         if (i >= level) {
-            const pyd_conv_layer *decoder[4] = {&m->decoder[i - 1][0], &m->decoder[i - 1][1],
-                                                &m->decoder[i - 1][2], &m->decoder[i - 1][3]};
+            const pyd_conv_layer *layers[4] = {&m->decoder[i - 1][0], &m->decoder[i - 1][1],
+                                               &m->decoder[i - 1][2], &m->decoder[i - 1][3]};
             decoder_band[i] =
-                fuse ? chain_band(decoder, 4, h, w, (uint64_t)w * intermediate * sizeof(float),
+                fuse ? chain_band(layers, 4, h, w, (uint64_t)w * intermediate * sizeof(float),
                                   m->decoder_band[i - 1])
                      : 0;
             for (int j = 0; j < 4; j++) {
-                if (decoder_band[i] == 0 || j == 3) {
-                    temp_floats[j % 2] =
-                        max_size(temp_floats[j % 2], pixels * (uint64_t)d->decoder_channels[j]);
-                }
-                scratch = max_size(scratch, conv_scratch(decoder[j]));
+                decoder[i][j] = new_region(
+                    &l, pixels * (uint64_t)d->decoder_channels[j] * sizeof(float));
+                scratch = max_size(scratch, conv_scratch(layers[j]));
             }
             if (i > level) {
                 const pyd_deconv_layer *u = &m->upsampler[i - 1];
@@ -252,59 +388,53 @@ void pyd_make_plan(const pydnet_model *m, int32_t height, int32_t width, int32_t
     if (conv_head) {
         scratch = max_size(scratch, conv_scratch(&m->head[level - 1]));
     }
-    if (resize_input) {
-        temp_floats[1] = max_size(temp_floats[1], (uint64_t)height * (uint64_t)width * 3);
-    }
     p->scratch_per_thread = align_up(scratch * sizeof(float)) / sizeof(float);
-    for (int t = 0; t < 2; t++) {
-        temp[t] = at;
-        at += align_up(temp_floats[t] * sizeof(float));
-    }
-    p->input = temp[1];
-    p->scratch = at;
-    at += p->scratch_per_thread * (uint64_t)m->threads * sizeof(float);
-    const uint64_t head = at;
-    at += align_up((uint64_t)(height >> level) * (uint64_t)(width >> level) * sizeof(float));
-    p->bands = at;
+    const int32_t scratch_region =
+        new_region(&l, p->scratch_per_thread * (uint64_t)m->threads * sizeof(float));
+    const int32_t input_region =
+        resize_input ? new_region(&l, (uint64_t)height * (uint64_t)width * 3 * sizeof(float))
+                     : -1;
+    const int32_t head = new_region(
+        &l, (uint64_t)(height >> level) * (uint64_t)(width >> level) * sizeof(float));
 
-    /* Encoder: conv{i}a (stride 2) into temp[0], conv{i}b into the level's concat buffer. The
-     * first layer reads the network input in its own format (8-bit frames in place). */
+    /* Encoder: conv{i}a (stride 2), then conv{i}b into the level's concat buffer. The first
+     * layer reads the network input in its own format (8-bit frames in place). */
     char name[sizeof p->steps[0].name];
     uint64_t in = PYD_PLAN_INPUT;
     int32_t in_stride = 3;
     for (int32_t i = 1; i <= levels; i++) {
         const int32_t h = height >> i, w = width >> i, c = d->encoder_channels[i - 1];
-        const int32_t first = p->step_count;
+        const int32_t step = p->step_count;
         snprintf(name, sizeof name, "pyramid.conv%da", (int)i);
-        add_conv(m, p, name, &m->encoder[i - 1][0], in, h * 2, w * 2, in_stride, temp[0], c,
-                 PYD_ACTIVATION_LEAKY_RELU);
+        add_conv(m, p, name, &m->encoder[i - 1][0], in, h * 2, w * 2, in_stride,
+                 ref(first[i], 0), c, PYD_ACTIVATION_LEAKY_RELU);
         snprintf(name, sizeof name, "pyramid.conv%db", (int)i);
-        add_conv(m, p, name, &m->encoder[i - 1][1], temp[0], h, w, c, concat[i],
-                 concat_stride[i], PYD_ACTIVATION_LEAKY_RELU);
+        add_conv(m, p, name, &m->encoder[i - 1][1], ref(first[i], 0), h, w, c,
+                 ref(concat[i], 0), concat_stride[i], PYD_ACTIVATION_LEAKY_RELU);
         if (encoder_band[i] > 0) {
-            bands = max_size(bands, add_group(p, first, 2, encoder_band[i]));
+            add_group(p, &l, step, 2, encoder_band[i]);
         }
-        in = concat[i];
+        in = ref(concat[i], 0);
         in_stride = concat_stride[i];
     }
 
     /* Decoders from the top level down to `level`. Each reads its concat buffer, whose upsampled
-     * channels the level above wrote, and ends in temp[1] (disp6, no activation). */
+     * channels the level above wrote, and ends in disp6 (no activation). */
     for (int32_t k = levels; k >= level; k--) {
         const int32_t h = height >> k, w = width >> k;
-        const int32_t first = p->step_count;
-        in = concat[k];
+        const int32_t step = p->step_count;
+        in = ref(concat[k], 0);
         in_stride = concat_stride[k];
         for (int j = 0; j < 4; j++) {
             snprintf(name, sizeof name, "L%d.estimator.disp%d", (int)k, j + 3);
-            add_conv(m, p, name, &m->decoder[k - 1][j], in, h, w, in_stride, temp[j % 2],
-                     d->decoder_channels[j],
+            add_conv(m, p, name, &m->decoder[k - 1][j], in, h, w, in_stride,
+                     ref(decoder[k][j], 0), d->decoder_channels[j],
                      j < 3 ? PYD_ACTIVATION_LEAKY_RELU : PYD_ACTIVATION_NONE);
-            in = temp[j % 2];
+            in = ref(decoder[k][j], 0);
             in_stride = d->decoder_channels[j];
         }
         if (decoder_band[k] > 0) {
-            bands = max_size(bands, add_group(p, first, 4, decoder_band[k]));
+            add_group(p, &l, step, 4, decoder_band[k]);
         }
         if (k > level) {
             /* Into the channels of the level below past its features. */
@@ -312,8 +442,8 @@ void pyd_make_plan(const pydnet_model *m, int32_t height, int32_t width, int32_t
             const pyd_deconv_layer *u = &m->upsampler[k - 1];
             snprintf(name, sizeof name, "L%d.upsampler", (int)k);
             pyd_step *s = add_step(
-                p, PYD_STEP_DECONV, name, temp[1],
-                concat[below] + (uint64_t)d->encoder_channels[below - 1] * sizeof(float));
+                p, PYD_STEP_DECONV, name, ref(decoder[k][3], 0),
+                ref(concat[below], (uint64_t)d->encoder_channels[below - 1] * sizeof(float)));
             s->algorithm = "deconv gemm";
             s->ukernel = u->ukernel;
             s->deconv = u;
@@ -329,24 +459,24 @@ void pyd_make_plan(const pydnet_model *m, int32_t height, int32_t width, int32_t
         }
     }
 
-    /* The head on the level's disp6 output (in temp[1]), then the resize. A conv head is a 3x3
+    /* The head on the level's disp6 output, then the resize. A conv head is a 3x3
      * convolution to one channel with a leaky ReLU (output_scale is in its packed weights); the
      * others read channel 0. */
     const int32_t h = height >> level, w = width >> level;
     snprintf(name, sizeof name, "L%d.disparity", (int)level);
     pyd_step *s;
     if (conv_head) {
-        add_conv(m, p, name, &m->head[level - 1], temp[1], h, w, d->decoder_channels[3], head, 1,
-                 PYD_ACTIVATION_LEAKY_RELU);
+        add_conv(m, p, name, &m->head[level - 1], ref(decoder[level][3], 0), h, w,
+                 d->decoder_channels[3], ref(head, 0), 1, PYD_ACTIVATION_LEAKY_RELU);
     } else {
-        s = add_step(p, PYD_STEP_HEAD, name, temp[1], head);
+        s = add_step(p, PYD_STEP_HEAD, name, ref(decoder[level][3], 0), ref(head, 0));
         s->algorithm = (d->flags & PYDNET_FLAG_RELU_HEAD) ? "relu head" : "sigmoid head";
         s->in_height = s->out_height = h;
         s->in_width = s->out_width = w;
         s->in_stride = d->decoder_channels[3];
         s->out_channels = s->out_stride = 1;
     }
-    s = add_step(p, PYD_STEP_RESIZE, "resize", head, PYD_PLAN_OUTPUT);
+    s = add_step(p, PYD_STEP_RESIZE, "resize", ref(head, 0), PYD_PLAN_OUTPUT);
     s->algorithm = "bilinear resize";
     s->in_height = h;
     s->in_width = w;
@@ -354,14 +484,27 @@ void pyd_make_plan(const pydnet_model *m, int32_t height, int32_t width, int32_t
     s->out_height = out_height;
     s->out_width = out_width;
     s->out_channels = s->out_stride = 1;
-    /* The band buffers last: their offsets were relative to the band region. */
+
+    /* Lifetimes: a group's members run band by band, interleaved, so every buffer a member uses
+     * lives through the whole group. The resized frame lives until the first layer has read it
+     * (the pass resizes it before the first step); the scratch, throughout. */
     for (int32_t i = 0; i < p->step_count; i++) {
-        if (p->steps[i].band_rows > 0) {
-            p->steps[i].out += p->bands;
-            p->steps[i + 1].in += p->bands;
-        }
+        const pyd_step *st = &p->steps[i];
+        const pyd_band_group *g = st->group >= 0 ? &p->groups[st->group] : NULL;
+        const int32_t from = g != NULL ? g->first : i;
+        const int32_t to = g != NULL ? g->first + g->count - 1 : i;
+        use(&l, st->in == PYD_PLAN_INPUT && input_region >= 0 ? ref(input_region, 0) : st->in,
+            from, to);
+        use(&l, st->out, from, to);
     }
-    p->total = p->bands + bands;
+    use(&l, ref(scratch_region, 0), 0, p->step_count - 1);
+    p->total = lay_out(&l, p->step_count);
+    for (int32_t i = 0; i < p->step_count; i++) {
+        p->steps[i].in = resolve(&l, p->steps[i].in);
+        p->steps[i].out = resolve(&l, p->steps[i].out);
+    }
+    p->scratch = l.regions[scratch_region].offset;
+    p->input = input_region >= 0 ? l.regions[input_region].offset : 0;
 }
 
 pydnet_status pyd_check_level(const pydnet_model *model, int32_t level, pydnet_error *error) {
@@ -415,11 +558,16 @@ size_t pydnet_workspace_size(const pydnet_model *model, int32_t level, int32_t n
         pyd_network_size(model, &net_height, &net_width, NULL) != PYDNET_OK) {
         return 0;
     }
-    /* The largest plan: with the resized frame; the output size does not change it. */
+    /* The larger plan of a frame read in place and a resized one (whose buffer lives only until
+     * the first layer has read it, so the layouts may differ either way); the output size does
+     * not change it. */
     pyd_plan p;
+    pyd_make_plan(model, net_height, net_width, level, 0, 0, 0, 1, &p);
+    const uint64_t in_place = p.total;
     pyd_make_plan(model, net_height, net_width, level, 0, 0, 1, 1, &p);
-    if (p.total > SIZE_MAX - PYD_ALIGNMENT) {
+    const uint64_t total = max_size(p.total, in_place);
+    if (total > SIZE_MAX - PYD_ALIGNMENT) {
         return 0;
     }
-    return (size_t)p.total + PYD_ALIGNMENT; /* room to align a buffer of any alignment */
+    return (size_t)total + PYD_ALIGNMENT; /* room to align a buffer of any alignment */
 }

@@ -61,8 +61,8 @@ typedef struct pyd_plan {
     uint64_t input;                 /* the resized frame, when there is one */
     uint64_t scratch;               /* im2col panels and Winograd blocks, one share per thread */
     uint64_t scratch_per_thread;    /* floats */
-    uint64_t bands;                 /* the band buffers of the groups (one group at a time) */
-    uint64_t total;                 /* bytes of the whole block */
+    uint64_t total;                 /* bytes of the whole block: buffers that never live at the
+                                       same time share bytes */
     int32_t step_count, group_count;
     pyd_step steps[PYD_MAX_STEPS];
     pyd_band_group groups[2 * PYDNET_MAX_LEVELS];  /* an encoder level and a decoder each */
