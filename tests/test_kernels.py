@@ -1109,6 +1109,35 @@ def test_isa_queries():
     assert lib.pyd_conv3x3_run(-1, shape, fptr(x), fptr(x), fptr(x), fptr(x), 1) == -1
 
 
+ISA_SUFFIXES = {"scalar": "scalar", "avx2": "avx2", "avx512": "avx512", "neon": "neon"}
+
+
+@pytest.mark.parametrize("isa", sorted(ISA_SUFFIXES))
+def test_each_layer_runs_the_kernel_that_pads_its_channels_least(isa):
+    """Every conv and upsampler of a pass uses, of its ISA's micro-kernels, the one whose width
+    pads its output channels (4x for an upsampler's taps) least, the wider on a tie: the 8-channel
+    last layer of each decoder gets a narrow one where the ISA has it (AVX2 12x8)."""
+    import pydnet_engine
+    from conftest import model_bytes, random_input
+
+    kernels = [k for k in CONV_KERNELS if k.name.endswith("__" + ISA_SUFFIXES[isa])]
+    if not kernels or not kernels[0].supported:
+        pytest.skip(f"this CPU or build has no {isa} kernels")
+    model = pydnet_engine.load_bytes(model_bytes(), threads=1, isa=isa)
+    rows = model.profile(random_input(64, 128), level=1, repeats=1)["layers"]
+    chosen = 0
+    for row in rows:
+        used = [k for k in kernels if k.name.removeprefix("pyd_f32_gemm_ukernel_") in row["kernel"]]
+        if not used:
+            continue  # the head and the resize use no GEMM
+        channels = row["shape"][2] * (4 if row["name"].endswith("upsampler") else 1)
+        padded = {k.name: -(-channels // k.nr) * k.nr for k in kernels}
+        best = min(kernels, key=lambda k: (padded[k.name], -k.nr))
+        assert used == [best], (row["name"], row["kernel"], channels)
+        chosen += 1
+    assert chosen >= 24
+
+
 # Every function of the kernels' cffi region, in either build, and the tests that cover it.
 COVERED = {
     "pyd_conv3x3_run": "test_conv3x3_sweep",
