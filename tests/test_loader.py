@@ -347,6 +347,46 @@ def test_file_equals_memory(name, tmp_path):
             assert np.array_equal(model.run_network(x, level), ref)
 
 
+LOAD_PEAK = """
+import os, sys, warnings
+import pydnet_engine
+from pydnet_engine._pydnet import lib
+
+def kib(field):
+    with open("/proc/self/status") as status:
+        return next(int(line.split()[1]) for line in status if line.startswith(field + ":"))
+
+with open("/proc/self/clear_refs", "w") as clear:
+    clear.write("5")  # the peak (VmHWM) starts again from the resident size
+before = kib("VmRSS")
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore", pydnet_engine.UntrainedModelWarning)
+    model = pydnet_engine.load(sys.argv[1], threads=1)
+print((kib("VmHWM") - before) * 1024, lib.pydnet_weights_size(model._handle),
+      os.path.getsize(sys.argv[1]))
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/status")
+def test_file_load_never_holds_the_file_and_the_packed_weights_at_once(tmp_path):
+    """pydnet_load_from_file gives each tensor's pages back as soon as it is packed, so the load's
+    peak stays under the packed weights plus half the file; holding the whole file to the end,
+    it was both (25 MB for PyD-Net, whose Winograd weights take twice the file)."""
+    import subprocess
+
+    path = tmp_path / "weights.bin"
+    path.write_bytes(encode(DEFAULT, seed=5))
+    run = subprocess.run(
+        [sys.executable, "-c", LOAD_PEAK, str(path)], capture_output=True, text=True, timeout=300
+    )
+    if run.returncode != 0 and "clear_refs" in run.stderr:
+        pytest.skip("this kernel cannot reset the peak resident size")
+    assert run.returncode == 0, run.stderr
+    grown, packed, size = map(int, run.stdout.split())
+    assert packed > size  # Winograd weights: the case where it matters
+    assert grown < packed + size // 2, (grown, packed, size)
+
+
 def test_raw_load_success(small):
     status, error, model = raw_load(small, threads=1)
     try:

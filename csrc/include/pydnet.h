@@ -188,7 +188,9 @@ PYDNET_API const char *pydnet_status_string(pydnet_status status);
 PYDNET_API void pydnet_options_init(pydnet_options *options);
 
 /* Loads a weights.bin file. `options` may be NULL for the defaults. On success *model is a new
- * model owned by the caller (free it with pydnet_free); on failure *model is NULL. */
+ * model owned by the caller (free it with pydnet_free); on failure *model is NULL. The file is
+ * read into memory, and on Linux each tensor's pages are given back once it is packed, so that
+ * the load holds little more than the packed weights (pydnet_weights_size) at its peak. */
 PYDNET_API pydnet_status pydnet_load_from_file(const char *path, const pydnet_options *options,
                                                pydnet_model **model, pydnet_error *error);
 

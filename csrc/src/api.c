@@ -1,8 +1,14 @@
 /* api.c: the public API around a model: status and enum names, options, loading (parse.c, then
  * prepack.c), the model's accessors, workspaces, and the image resize utility. Inference is in
  * forward.c, profiling in profile.c. */
+#if defined(__linux__)
+#define _DEFAULT_SOURCE /* open, fstat, fdopen, mmap and madvise under -std=c11 */
+#include <sys/mman.h>
+#else
 #define _POSIX_C_SOURCE 200809L /* open, fstat, fdopen under -std=c11 */
+#endif
 #include <fcntl.h>
+#include <stdint.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <sys/stat.h>
@@ -70,8 +76,10 @@ static int32_t default_threads(void) {
     return n < 1024 ? (int32_t)n : 1024;
 }
 
-pydnet_status pydnet_load_from_memory(const void *data, size_t size, const pydnet_options *options,
-                                      pydnet_model **model, pydnet_error *error) {
+/* pydnet_load_from_memory, telling `consumed` (may be NULL) when each tensor's bytes have been
+ * packed. */
+static pydnet_status load(const void *data, size_t size, const pydnet_options *options,
+                          pyd_consumed_fn *consumed, pydnet_model **model, pydnet_error *error) {
     if (model == NULL) {
         return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT, "model must not be NULL");
     }
@@ -122,7 +130,7 @@ pydnet_status pydnet_load_from_memory(const void *data, size_t size, const pydne
     size_t count = 0;
     pydnet_status status = pyd_parse_weights(data, size, m, tensors, &count, error);
     if (status == PYDNET_OK) {
-        status = pyd_prepack(m, tensors, count, opts.plan, error);
+        status = pyd_prepack(m, tensors, count, opts.plan, consumed, error);
     }
     free(tensors);
     if (status == PYDNET_OK && m->threads > 1) {
@@ -137,6 +145,52 @@ pydnet_status pydnet_load_from_memory(const void *data, size_t size, const pydne
     }
     *model = m;
     return pyd_set_ok(error);
+}
+
+pydnet_status pydnet_load_from_memory(const void *data, size_t size, const pydnet_options *options,
+                                      pydnet_model **model, pydnet_error *error) {
+    return load(data, size, options, NULL, model, error);
+}
+
+/* The file's bytes during a load. On Linux they are read into a private anonymous mapping whose
+ * pages are given back as soon as the tensors on them are packed, so that the file and the
+ * packed weights (2x its size with Winograd) are never resident at once: loading PyD-Net peaked
+ * at 25 MB before, with the whole file held to the end. Elsewhere, plain malloc. */
+static uint8_t *file_buffer(size_t size) {
+#if defined(__linux__)
+    void *p = mmap(NULL, size, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
+    return p != MAP_FAILED ? p : NULL;
+#else
+    return malloc(size);
+#endif
+}
+
+static void free_file_buffer(uint8_t *buffer, size_t size) {
+#if defined(__linux__)
+    munmap(buffer, size);
+#else
+    (void)size;
+    free(buffer);
+#endif
+}
+
+/* Gives back the whole pages inside [data, data + nbytes): nothing reads them again (a tensor's
+ * bytes are packed once, and tensors never overlap, so no other tensor is on those pages). */
+static void release_tensor(const uint8_t *data, uint64_t nbytes) {
+#if defined(__linux__)
+    const long page_size = sysconf(_SC_PAGESIZE);
+    if (page_size <= 0) {
+        return;
+    }
+    const uintptr_t page = (uintptr_t)page_size, start = (uintptr_t)data;
+    const uintptr_t from = (start + page - 1) / page * page, to = (start + nbytes) / page * page;
+    if (to > from) {
+        (void)madvise((void *)from, to - from, MADV_DONTNEED); /* advice: failing costs memory */
+    }
+#else
+    (void)data;
+    (void)nbytes;
+#endif
 }
 
 pydnet_status pydnet_load_from_file(const char *path, const pydnet_options *options,
@@ -175,7 +229,8 @@ pydnet_status pydnet_load_from_file(const char *path, const pydnet_options *opti
         close(fd);
         return pyd_set_error(error, PYDNET_ERROR_IO, "cannot open '%s'", path);
     }
-    uint8_t *buffer = malloc(size > 0 ? (size_t)size : 1);
+    const size_t mapped = size > 0 ? (size_t)size : 1;
+    uint8_t *buffer = file_buffer(mapped);
     if (buffer == NULL) {
         fclose(f);
         return pyd_set_error(error, PYDNET_ERROR_OUT_OF_MEMORY,
@@ -185,11 +240,12 @@ pydnet_status pydnet_load_from_file(const char *path, const pydnet_options *opti
     const int failed = ferror(f);
     fclose(f);
     if (failed || got != (size_t)size) {
-        free(buffer);
+        free_file_buffer(buffer, mapped);
         return pyd_set_error(error, PYDNET_ERROR_IO, "cannot read '%s'", path);
     }
-    const pydnet_status status = pydnet_load_from_memory(buffer, (size_t)size, options, model, error);
-    free(buffer);
+    const pydnet_status status =
+        load(buffer, (size_t)size, options, release_tensor, model, error);
+    free_file_buffer(buffer, mapped);
     return status;
 }
 

@@ -289,7 +289,7 @@ static void read_values(const pyd_tensor *t, float *dst) {
 
 /* Every layer is a weight tensor and its bias, adjacent in the list. */
 pydnet_status pyd_prepack(pydnet_model *m, const pyd_tensor *list, size_t count,
-                          const char *plan, pydnet_error *error) {
+                          const char *plan, pyd_consumed_fn *consumed, pydnet_error *error) {
     int32_t chosen[PYD_MAX_TENSORS];
     const pydnet_status parsed = parse_plan(m, plan, list, count, chosen, error);
     if (parsed != PYDNET_OK) {
@@ -338,6 +338,10 @@ pydnet_status pyd_prepack(pydnet_model *m, const pyd_tensor *list, size_t count,
         float *bias = scratch + pyd_tensor_elements(w);
         read_values(w, scratch);
         read_values(b, bias);
+        if (consumed != NULL) {
+            consumed(w->data, w->nbytes);
+            consumed(b->data, b->nbytes);
+        }
         if (w->kind == PYD_TENSOR_CONV_WEIGHT) {
             pyd_conv_layer *c = w->conv;
             if (c->head && m->info.output_scale != 1.0f) {
