@@ -23,6 +23,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+import pydnet_engine
+from conftest import model_bytes, random_input
 from pydnet_engine._pydnet import ffi, lib
 
 # ------------------------------------------------------------------------------------------------
@@ -1109,18 +1111,12 @@ def test_isa_queries():
     assert lib.pyd_conv3x3_run(-1, shape, fptr(x), fptr(x), fptr(x), fptr(x), 1) == -1
 
 
-ISA_SUFFIXES = {"scalar": "scalar", "avx2": "avx2", "avx512": "avx512", "neon": "neon"}
-
-
-@pytest.mark.parametrize("isa", sorted(ISA_SUFFIXES))
+@pytest.mark.parametrize("isa", ["avx2", "avx512", "neon", "scalar"])
 def test_each_layer_runs_the_kernel_that_pads_its_channels_least(isa):
     """Every conv and upsampler of a pass uses, of its ISA's micro-kernels, the one whose width
     pads its output channels (4x for an upsampler's taps) least, the wider on a tie: the 8-channel
     last layer of each decoder gets a narrow one where the ISA has it (AVX2 12x8)."""
-    import pydnet_engine
-    from conftest import model_bytes, random_input
-
-    kernels = [k for k in CONV_KERNELS if k.name.endswith("__" + ISA_SUFFIXES[isa])]
+    kernels = [k for k in CONV_KERNELS if k.name.endswith("__" + isa)]
     if not kernels or not kernels[0].supported:
         pytest.skip(f"this CPU or build has no {isa} kernels")
     model = pydnet_engine.load_bytes(model_bytes(), threads=1, isa=isa)

@@ -20,6 +20,7 @@ import dataclasses
 import math
 import mmap
 import struct
+import subprocess
 import sys
 import warnings
 import zlib
@@ -372,8 +373,6 @@ def test_file_load_never_holds_the_file_and_the_packed_weights_at_once(tmp_path)
     """pydnet_load_from_file gives each tensor's pages back as soon as it is packed, so the load's
     peak stays under the packed weights plus half the file; holding the whole file to the end,
     it was both (25 MB for PyD-Net, whose Winograd weights take twice the file)."""
-    import subprocess
-
     path = tmp_path / "weights.bin"
     path.write_bytes(encode(DEFAULT, seed=5))
     run = subprocess.run(

@@ -290,10 +290,8 @@ static uint64_t lay_out(layout *l, int32_t steps) {
         }
     }
     const uint64_t breadth = place(l, by_breadth, m);
-    if (place(l, by_size, n) < breadth) {
-        return place(l, by_size, n); /* places again: the offsets are those of the last call */
-    }
-    return place(l, by_breadth, m);
+    const uint64_t size = place(l, by_size, n); /* the offsets are those of the last call */
+    return size < breadth ? size : place(l, by_breadth, m);
 }
 
 static uint64_t resolve(layout *l, uint64_t where) {
