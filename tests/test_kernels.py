@@ -476,6 +476,58 @@ def test_conv3x3_stride2_32_and_33_pixels(kernel, in_hw, padding):
     check_conv(kernel, x, wt, b, 2, padding, LEAKY, 0.37, threads=(1, 2, 3))
 
 
+@pytest.mark.parametrize("padding", ["torch", "tf_same"])
+@pytest.mark.parametrize("stride", [1, 2])
+@pytest.mark.parametrize("kernel", KERNEL_PARAMS)
+def test_conv3x3_column_stacks(kernel, stride, padding):
+    """Rows of 168 output pixels, whole tiles for every micro-kernel but 28x16, gathered as column
+    stacks; with 200 input channels a row is several segments (a scratch holds 28 to 64 pixels'
+    stack), whose edges must meet exactly. Threads 1, 2 and 3 bitwise equal."""
+    in_w = 168 * stride if padding == "tf_same" else 168 * stride - (stride - 1)
+    x, wt, b = conv_case(stride * 10 + len(padding), 2 * stride + 1, in_w, 200, 9)
+    assert conv_geometry(in_w, stride, padding)[0] == 168
+    check_conv(kernel, x, wt, b, stride, padding, LEAKY, 0.2, threads=(1, 2, 3))
+
+
+@pytest.mark.parametrize("order", ["rgb", "bgr"])
+@pytest.mark.parametrize("padding", ["torch", "tf_same"])
+@pytest.mark.parametrize("kernel", KERNEL_PARAMS)
+def test_conv3x3_8bit_frames(kernel, padding, order):
+    """The first layer on an 8-bit frame, as the model runs it: stride 2, values read as
+    v * float32(1/255), BGR reordered; wide rows (column stacks) and a narrow frame (patches)."""
+    for h, wd in [(9, 335), (5, 9)]:
+        rng = np.random.default_rng(h + len(order))
+        frame = rng.integers(0, 256, (h, wd, 3), dtype=np.uint8)
+        x = frame.astype(np.float32) * np.float32(1.0 / 255.0)
+        _, wt, b = conv_case(wd, h, wd, 3, 16)
+        out_h, pad_top = conv_geometry(h, 2, padding)
+        out_w, pad_left = conv_geometry(wd, 2, padding)
+        acc, absacc = conv3x3_ref(x, wt, b, 2, pad_top, pad_left, out_h, out_w)
+        ref = leaky(acc, LEAKY, 0.2)
+        shape = ffi.new("pyd_conv3x3_shape *")
+        shape.in_height, shape.in_width, shape.in_channels, shape.in_stride = h, wd, 3, 3
+        shape.out_height, shape.out_width, shape.out_channels, shape.out_stride = (
+            out_h,
+            out_w,
+            16,
+            16,
+        )
+        shape.stride, shape.pad_top, shape.pad_left = 2, pad_top, pad_left
+        shape.activation, shape.alpha = LEAKY, 0.2
+        shape.in_format = lib.PYD_INPUT_BGR_U8 if order == "bgr" else lib.PYD_INPUT_RGB_U8
+        src = np.ascontiguousarray(frame[:, :, ::-1] if order == "bgr" else frame)
+        outs = []
+        for threads in (1, 2):
+            out = np.full((out_h, out_w, 16), np.nan, np.float32)
+            status = lib.pyd_conv3x3_run(
+                kernel.index, shape, ffi.from_buffer(src), fptr(wt), fptr(b), fptr(out), threads
+            )
+            assert status == 0
+            assert_close(out, ref, dot_tolerance(absacc, 27), f"{kernel.name} {h}x{wd} t{threads}")
+            outs.append(out)
+        assert np.array_equal(outs[0].view(np.uint32), outs[1].view(np.uint32))
+
+
 @pytest.mark.parametrize("extra_in,offset_in", [(1, 0), (1, 1), (13, 0), (13, 7)])
 @pytest.mark.parametrize(
     "extra_out,offset_out,lead", [(1, 0, 0), (1, 1, 0), (9, 4, 5), (17, 17, 1)]

@@ -1,6 +1,14 @@
-/* 3x3 convolution as im2col + GEMM. The patch matrix is built in panels of whole micro-kernel
- * tiles sized to stay in L2 (never the full im2col matrix), and multiplied by the weights packed
- * at load for the layer's micro-kernel, with bias and activation in the micro-kernel's epilogue. */
+/* 3x3 convolution as im2col + GEMM, with bias and activation in the micro-kernel's epilogue.
+ *
+ * The GEMM's K runs over taps in (kx, ky, ci) order. With that order the patch of output pixel
+ * (oy, ox) is three consecutive entries of its row's column stack, an entry being input column
+ * ix's three rows of taps (3 * cin floats): so for a row of output pixels the GEMM reads the
+ * patches in place, stride * 3 * cin floats apart, from a stack that holds each input value three
+ * times, where an im2col matrix holds it nine times (gathering took 9% of a level-1 im2col pass,
+ * 6.5% with stacks). Rows whose last micro-kernel tile would pad too much (the narrow maps of the
+ * deepest levels) gather whole patches into a panel instead; both read the same values in the
+ * same order, so the two give identical results. Both buffers are sized to stay in L2 (never the
+ * whole im2col matrix). */
 #include <string.h>
 
 #include "../common/aligned_alloc.h"
@@ -9,7 +17,7 @@
 #include "kernels.h"
 
 /* Floats of one im2col panel: 192 KiB, which leaves room in a 1-2 MiB L2 for a block of packed
- * weights (up to 9 * 192 * 32 floats). */
+ * weights (up to 9 * 192 * 32 floats). The column stacks use the same scratch. */
 #define PANEL_FLOATS (48u * 1024u)
 
 static size_t div_up(size_t a, size_t b) { return (a + b - 1) / b; }
@@ -28,9 +36,12 @@ void pyd_conv3x3_pack(int32_t in_channels, int32_t out_channels, uint32_t nr,
     for (size_t co = 0; co < cout; co++) {
         float *block = packed + (co / nr) * k * nr + co % nr;
         for (size_t ci = 0; ci < cin; ci++) {
-            for (size_t t = 0; t < 9; t++) {
-                /* row (ky * 3 + kx) * cin + ci of the GEMM's B operand */
-                block[(t * cin + ci) * nr] = weights_oihw[(co * cin + ci) * 9 + t];
+            for (size_t ky = 0; ky < 3; ky++) {
+                for (size_t kx = 0; kx < 3; kx++) {
+                    /* row (kx * 3 + ky) * cin + ci of the GEMM's B operand */
+                    block[((kx * 3 + ky) * cin + ci) * nr] =
+                        weights_oihw[(co * cin + ci) * 9 + ky * 3 + kx];
+                }
             }
         }
         packed_bias[co] = bias[co];
@@ -56,58 +67,115 @@ static inline void gather_u8(float *dst, const uint8_t *src, int bgr) {
     dst[2] = (float)src[bgr ? 0 : 2] * scale;
 }
 
+/* Elements (floats or bytes) from one input row to the next. */
+static size_t row_elements(const pyd_conv3x3_shape *s) {
+    const size_t pixel = s->in_format != PYD_INPUT_F32 ? 3 : (size_t)s->in_stride;
+    return s->in_row_stride > 0 ? (size_t)s->in_row_stride : (size_t)s->in_width * pixel;
+}
+
+/* Writes the cin taps of input pixel (iy, ix) to dst, zeros outside the input. */
+static inline void gather_tap(const pyd_conv3x3_shape *s, const void *input, size_t row_stride,
+                              int32_t iy, int32_t ix, float *dst) {
+    const size_t cin = (size_t)s->in_channels;
+    if (iy < 0 || iy >= s->in_height || ix < 0 || ix >= s->in_width) {
+        memset(dst, 0, cin * sizeof(float));
+    } else if (s->in_format != PYD_INPUT_F32) {
+        gather_u8(dst, (const uint8_t *)input + (size_t)iy * row_stride + 3 * (size_t)ix,
+                  s->in_format == PYD_INPUT_BGR_U8);
+    } else {
+        pyd_copy_floats(dst, (const float *)input + (size_t)iy * row_stride +
+                                 (size_t)ix * (size_t)s->in_stride, cin);
+    }
+}
+
+/* Copies `count` runs of n floats, src_step and dst_step floats apart: a loop of fixed-size
+ * copies for the channel counts of PyD-Net's layers, the size chosen once, not a run. */
+static void copy_runs(float *dst, size_t dst_step, const float *src, size_t src_step,
+                      size_t count, size_t n) {
+#define PYD_COPY_RUNS(N)                                                                          \
+    for (size_t i = 0; i < count; i++) {                                                          \
+        memcpy(dst + i * dst_step, src + i * src_step, (N) * sizeof(float));                      \
+    }                                                                                             \
+    break;
+    switch (n) {
+    case 3: PYD_COPY_RUNS(3)
+    case 16: PYD_COPY_RUNS(16)
+    case 24: PYD_COPY_RUNS(24)
+    case 32: PYD_COPY_RUNS(32)
+    default:
+        for (size_t i = 0; i < count; i++) {
+            pyd_copy_floats(dst + i * dst_step, src + i * src_step, n);
+        }
+        break;
+    }
+#undef PYD_COPY_RUNS
+}
+
+/* The column stack of output row oy: `entries` entries from input column ix_lo on, each the taps
+ * of rows oy * stride - pad_top + 0..2 (3 * cin floats). Bounds are checked once a row, not a
+ * tap: the first layer's 8-bit taps took nearly half its time gathered one by one. */
+static void stack_columns(const pyd_conv3x3_shape *s, const void *input, int32_t oy, int32_t ix_lo,
+                          size_t entries, float *stack) {
+    const size_t cin = (size_t)s->in_channels, width = 3 * cin, row_stride = row_elements(s);
+    /* Entries [lo, hi) are inside the input's columns. */
+    const size_t lo = ix_lo < 0 ? (size_t)-ix_lo : 0;
+    const int64_t right = (int64_t)s->in_width - ix_lo;
+    size_t hi = right < 0 ? 0 : (size_t)right < entries ? (size_t)right : entries;
+    hi = hi < lo ? lo : hi;
+    for (int32_t ky = 0; ky < 3; ky++) {
+        const int32_t iy = oy * s->stride - s->pad_top + ky;
+        float *slot = stack + (size_t)ky * cin;
+        const int inside = iy >= 0 && iy < s->in_height && lo < hi;
+        /* Zeros before and after the input's columns, or all along a row outside it. */
+        for (size_t e = 0; e < (inside ? lo : entries); e++) {
+            memset(slot + e * width, 0, cin * sizeof(float));
+        }
+        for (size_t e = inside ? hi : entries; e < entries; e++) {
+            memset(slot + e * width, 0, cin * sizeof(float));
+        }
+        if (!inside) {
+            continue;
+        }
+        if (s->in_format != PYD_INPUT_F32) {
+            const uint8_t *src = (const uint8_t *)input + (size_t)iy * row_stride;
+            const int bgr = s->in_format == PYD_INPUT_BGR_U8;
+            const float scale = 1.0f / 255.0f;
+            /* Converted a run of pixels at a time, a loop that vectorises, then placed. */
+            for (size_t e0 = lo; e0 < hi; e0 += 32) {
+                const size_t n = hi - e0 < 32 ? hi - e0 : 32;
+                const uint8_t *px = src + 3 * (size_t)(ix_lo + (int64_t)e0);
+                float run[96];
+                for (size_t i = 0; i < 3 * n; i++) {
+                    run[i] = (float)px[i] * scale;
+                }
+                for (size_t i = 0; i < n; i++) {
+                    float *dst = slot + (e0 + i) * width;
+                    dst[0] = run[3 * i + (bgr ? 2 : 0)];
+                    dst[1] = run[3 * i + 1];
+                    dst[2] = run[3 * i + (bgr ? 0 : 2)];
+                }
+            }
+        } else {
+            const size_t pixel = (size_t)s->in_stride;
+            const float *src = (const float *)input + (size_t)iy * row_stride;
+            copy_runs(slot + lo * width, width, src + (size_t)(ix_lo + (int64_t)lo) * pixel, pixel,
+                      hi - lo, cin);
+        }
+    }
+}
+
 /* Gathers the 3x3 patches of output pixels [first, first + count) into rows of `panel`, and
  * zero rows up to `rows` so that the last micro-kernel tile reads defined values. */
 static void im2col_panel(const pyd_conv3x3_shape *s, const void *input, size_t first, size_t count,
                          size_t rows, float *panel) {
-    const size_t cin = (size_t)s->in_channels;
-    const size_t krow = 9 * cin;
-    const int u8 = s->in_format != PYD_INPUT_F32, bgr = s->in_format == PYD_INPUT_BGR_U8;
-    const size_t pixel = u8 ? 3 : (size_t)s->in_stride;
-    const size_t row_stride =
-        s->in_row_stride > 0 ? (size_t)s->in_row_stride : (size_t)s->in_width * pixel;
+    const size_t cin = (size_t)s->in_channels, krow = 9 * cin, row_stride = row_elements(s);
     int32_t oy = (int32_t)(first / (size_t)s->out_width);
     int32_t ox = (int32_t)(first % (size_t)s->out_width);
-    /* When pixels are dense (in_stride == cin) a row of three taps is one contiguous run of
-     * 3 * cin floats, whatever the stride. */
-    const int dense_rows = !u8 && s->in_stride == s->in_channels;
     for (size_t p = 0; p < count; p++) {
-        float *dst = panel + p * krow;
-        const int32_t ix0 = ox * s->stride - s->pad_left;
-        const int inside_x = ix0 >= 0 && ix0 + 2 < s->in_width;
-        for (int32_t ky = 0; ky < 3; ky++) {
-            const int32_t iy = oy * s->stride - s->pad_top + ky;
-            float *taps = dst + (size_t)ky * 3 * cin;
-            if (iy < 0 || iy >= s->in_height) {
-                memset(taps, 0, 3 * cin * sizeof(float));
-                continue;
-            }
-            if (u8) {
-                const uint8_t *row = (const uint8_t *)input + (size_t)iy * row_stride;
-                for (int32_t kx = 0; kx < 3; kx++) {
-                    const int32_t ix = ix0 + kx;
-                    if (ix < 0 || ix >= s->in_width) {
-                        memset(taps + 3 * kx, 0, 3 * sizeof(float));
-                    } else {
-                        gather_u8(taps + 3 * kx, row + 3 * (size_t)ix, bgr);
-                    }
-                }
-                continue;
-            }
-            const float *row = (const float *)input + (size_t)iy * row_stride;
-            if (dense_rows && inside_x) {
-                pyd_copy_floats(taps, row + (size_t)ix0 * cin, 3 * cin);
-                continue;
-            }
-            for (int32_t kx = 0; kx < 3; kx++) {
-                const int32_t ix = ix0 + kx;
-                float *tap = taps + (size_t)kx * cin;
-                if (ix < 0 || ix >= s->in_width) {
-                    memset(tap, 0, cin * sizeof(float));
-                } else {
-                    pyd_copy_floats(tap, row + (size_t)ix * (size_t)s->in_stride, cin);
-                }
-            }
+        const int32_t ix0 = ox * s->stride - s->pad_left, iy0 = oy * s->stride - s->pad_top;
+        for (int32_t t = 0; t < 9; t++) {
+            gather_tap(s, input, row_stride, iy0 + t % 3, ix0 + t / 3,
+                       panel + p * krow + (size_t)t * cin);
         }
         if (++ox == s->out_width) {
             ox = 0;
@@ -119,59 +187,95 @@ static void im2col_panel(const pyd_conv3x3_shape *s, const void *input, size_t f
     }
 }
 
-size_t pyd_conv3x3_job_init(pyd_conv3x3_job *job, int threads) {
-    const pyd_conv3x3_shape *s = job->shape;
-    const size_t pixels = (size_t)s->out_height * (size_t)s->out_width;
-    const size_t k = 9 * (size_t)s->in_channels, mr = job->ukernel->mr;
-    const size_t blocks = div_up((size_t)s->out_channels, job->ukernel->nr);
-    /* Panels of whole tiles, at least four per thread where the layer is large enough (rounded
-     * down: 10 tiles in panels of 2 gave 3 panels to one thread and 2 to the other), and for
-     * small layers the output channel blocks split too so that every thread has work. */
-    const size_t tiles = div_up(pixels, mr);
-    size_t per_panel = tiles / (4 * (size_t)threads);
-    const size_t cap = tiles_per_panel_max(k, mr);
-    per_panel = per_panel < 1 ? 1 : per_panel > cap ? cap : per_panel;
-    const size_t panels = div_up(tiles, per_panel);
-    size_t groups = 1;
-    if (panels < 2 * (size_t)threads) {
-        groups = div_up(2 * (size_t)threads, panels);
-        groups = groups > blocks ? blocks : groups;
-    }
-    job->panel_pixels = per_panel * mr;
-    job->groups = groups;
-    job->head_panels = panels;
-    if (threads == 1 || groups > 1 || per_panel == 1) {
-        return panels * groups;
-    }
-    /* The threads take the tasks in order as they come free, so they finish at most one task
-     * apart: the last round of panels (one a thread) is cut into single micro-kernel tiles, as in
-     * the Winograd blocks (conv3x3_winograd.c). */
-    const size_t tail = (size_t)threads * per_panel;
-    job->head_panels = tiles > tail ? (tiles - tail) / per_panel : 0;
-    return job->head_panels + div_up(pixels - job->head_panels * job->panel_pixels, mr);
+/* Stack entries a segment of `tiles` tiles reads, the rows past the last pixel included. */
+static size_t stack_entries(size_t tiles, size_t mr, size_t stride) {
+    return (tiles * mr - 1) * stride + 3;
 }
 
-/* Task (panel, group): the panel's patches times the group's output channel blocks. A task of a
- * split panel gathers the patches itself: panels are split in the smallest layers only, where
- * that costs next to nothing. */
+size_t pyd_conv3x3_job_init(pyd_conv3x3_job *job, int threads) {
+    const pyd_conv3x3_shape *s = job->shape;
+    const size_t width = (size_t)s->out_width, height = (size_t)s->out_height;
+    const size_t pixels = height * width;
+    const size_t cin = (size_t)s->in_channels, k = 9 * cin, mr = job->ukernel->mr;
+    const size_t blocks = div_up((size_t)s->out_channels, job->ukernel->nr);
+    const size_t row_tiles = div_up(width, mr);
+    size_t tasks;
+    job->segment_tiles = 0;
+    if (16 * (row_tiles * mr - width) <= width) {
+        /* Column stacks, a task a segment of a row: the longest that fits the scratch, cut into
+         * equal segments until there are four tasks a thread where the layer has the rows. */
+        const size_t fit = pyd_conv3x3_scratch_floats(s->in_channels, (uint32_t)mr) / (3 * cin);
+        size_t segment = ((fit - 3) / (size_t)s->stride + 1) / mr;
+        segment = segment < 1 ? 1 : segment > row_tiles ? row_tiles : segment;
+        size_t per_row = div_up(row_tiles, segment);
+        const size_t want = div_up(4 * (size_t)threads, height);
+        per_row = per_row < want ? (want < row_tiles ? want : row_tiles) : per_row;
+        job->segment_tiles = div_up(row_tiles, per_row);
+        job->segments_per_row = div_up(row_tiles, job->segment_tiles);
+        tasks = height * job->segments_per_row;
+    } else {
+        /* Panels of whole tiles, at least four per thread where the layer is large enough
+         * (rounded down: 10 tiles in panels of 2 gave 3 panels to one thread and 2 to the
+         * other). */
+        const size_t tiles = div_up(pixels, mr);
+        size_t per_panel = tiles / (4 * (size_t)threads);
+        const size_t cap = tiles_per_panel_max(k, mr);
+        per_panel = per_panel < 1 ? 1 : per_panel > cap ? cap : per_panel;
+        job->panel_pixels = per_panel * mr;
+        job->head_panels = tasks = div_up(tiles, per_panel);
+        if (threads > 1 && tasks >= 2 * (size_t)threads && per_panel > 1) {
+            /* The threads take the tasks in order as they come free, so they finish at most one
+             * task apart: the last round of panels (one a thread) is cut into single
+             * micro-kernel tiles, as in the Winograd blocks (conv3x3_winograd.c). */
+            const size_t tail = (size_t)threads * per_panel;
+            job->head_panels = tiles > tail ? (tiles - tail) / per_panel : 0;
+            tasks = job->head_panels + div_up(pixels - job->head_panels * job->panel_pixels, mr);
+        }
+    }
+    /* For small layers the output channel blocks split too, so that every thread has work. */
+    job->groups = 1;
+    if (tasks > 0 && tasks < 2 * (size_t)threads) {
+        job->groups = div_up(2 * (size_t)threads, tasks);
+        job->groups = job->groups > blocks ? blocks : job->groups;
+    }
+    return tasks * job->groups;
+}
+
+/* Task (part, group): a row segment's or a panel's patches times the group's output channel
+ * blocks. Tasks that share a part gather its patches each: parts are shared in the smallest
+ * layers only, where that costs next to nothing. */
 void pyd_conv3x3_task(void *context, uint32_t thread, size_t task) {
     const pyd_conv3x3_job *job = context;
     const pyd_conv3x3_shape *s = job->shape;
     const pyd_gemm_ukernel *uk = job->ukernel;
-    const size_t pixels = (size_t)s->out_height * (size_t)s->out_width;
-    const size_t k = 9 * (size_t)s->in_channels, mr = uk->mr, nr = uk->nr;
+    const size_t width = (size_t)s->out_width, pixels = (size_t)s->out_height * width;
+    const size_t cin = (size_t)s->in_channels, k = 9 * cin, mr = uk->mr, nr = uk->nr;
     const size_t cout = (size_t)s->out_channels, blocks = div_up(cout, nr);
     const size_t ldc = (size_t)s->out_stride;
     const float *bias = job->packed + blocks * k * nr;
     float *scratch = job->scratch + job->scratch_stride * thread;
-    const size_t panel = task / job->groups, group = task % job->groups;
-    const size_t head = job->head_panels;
-    const size_t first = panel < head ? panel * job->panel_pixels
-                                      : head * job->panel_pixels + (panel - head) * mr;
-    const size_t size = panel < head ? job->panel_pixels : mr;
-    const size_t count = pixels - first < size ? pixels - first : size;
+    const size_t part = task / job->groups, group = task % job->groups;
+    size_t first, count, lda, step;
+    if (job->segment_tiles > 0) {
+        const size_t oy = part / job->segments_per_row, segment = job->segment_tiles * mr;
+        const size_t ox = part % job->segments_per_row * segment;
+        first = oy * width + ox;
+        count = width - ox < segment ? width - ox : segment;
+        lda = (size_t)s->stride * 3 * cin;
+        step = mr * lda;
+        stack_columns(s, job->input, (int32_t)oy, (int32_t)ox * s->stride - s->pad_left,
+                      stack_entries(div_up(count, mr), mr, (size_t)s->stride), scratch);
+    } else {
+        const size_t head = job->head_panels;
+        first = part < head ? part * job->panel_pixels
+                            : head * job->panel_pixels + (part - head) * mr;
+        const size_t size = part < head ? job->panel_pixels : mr;
+        count = pixels - first < size ? pixels - first : size;
+        lda = k;
+        step = mr * k;
+        im2col_panel(s, job->input, first, count, div_up(count, mr) * mr, scratch);
+    }
     const size_t ntiles = div_up(count, mr);
-    im2col_panel(s, job->input, first, count, ntiles * mr, scratch);
     const size_t block_begin = blocks * group / job->groups;
     const size_t block_end = blocks * (group + 1) / job->groups;
     for (size_t jb = block_begin; jb < block_end; jb++) {
@@ -179,7 +283,7 @@ void pyd_conv3x3_task(void *context, uint32_t thread, size_t task) {
         const float *b = job->packed + jb * k * nr;
         for (size_t t = 0; t < ntiles; t++) {
             const size_t row = t * mr;
-            uk->fn(count - row < mr ? count - row : mr, cout - j, k, scratch + row * k, k, b,
+            uk->fn(count - row < mr ? count - row : mr, cout - j, k, scratch + t * step, lda, b,
                    bias + j, job->output + (first + row) * ldc + j, ldc, s->activation, s->alpha);
         }
     }

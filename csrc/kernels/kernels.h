@@ -167,8 +167,8 @@ typedef enum pyd_conv_algorithm {
     PYD_CONV_ALGORITHM_WINOGRAD_F6 = 6      /* Winograd F(6x6, 3x3) */
 } pyd_conv_algorithm;
 
-/* Packed 3x3 weights for a micro-kernel of width nr: ceil(cout / nr) blocks of [9 * cin][nr],
- * then the bias padded to ceil(cout / nr) * nr; zeros past cout. */
+/* Packed 3x3 weights for a micro-kernel of width nr: ceil(cout / nr) blocks of [9 * cin][nr], K
+ * in (kx, ky, ci) order, then the bias padded to ceil(cout / nr) * nr; zeros past cout. */
 size_t pyd_conv3x3_packed_floats(int32_t in_channels, int32_t out_channels, uint32_t nr);
 void pyd_conv3x3_pack(int32_t in_channels, int32_t out_channels, uint32_t nr,
                       const float *weights_oihw, const float *bias, float *packed);
@@ -196,8 +196,11 @@ typedef struct pyd_conv3x3_job {
     float *output;
     float *scratch;             /* pyd_conv3x3_scratch_floats a thread, scratch_stride apart */
     size_t scratch_stride;
-    size_t panel_pixels, groups;    /* set by the init */
-    size_t head_panels;             /* set by the init: panels of panel_pixels, before the tail */
+    /* Set by the init. Column stacks (conv3x3_im2col.c): segment_tiles > 0 micro-kernel tiles a
+     * task, segments_per_row a row; else panels, head_panels of panel_pixels before the tail. */
+    size_t segment_tiles, segments_per_row;
+    size_t panel_pixels, head_panels;
+    size_t groups;
 } pyd_conv3x3_job;
 size_t pyd_conv3x3_job_init(pyd_conv3x3_job *job, int threads);
 void pyd_conv3x3_task(void *job, uint32_t thread, size_t task);
