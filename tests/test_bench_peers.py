@@ -327,3 +327,34 @@ def test_bench_busy_machine_mode(weights):
     loads = [0, 1, os.cpu_count() or 1]
     assert [int(row[1]) for row in rows] == loads, result.stdout
     assert all(float(v) > 0 for row in rows for v in row[2:]), result.stdout
+
+
+def test_profile_takes_the_algorithm_and_the_plan(weights):
+    """tools/profile.py --conv and --plan are load()'s: every conv row names the algorithm asked
+    for (stride-2 layers are always im2col), a plan overrides --conv for the layer it names, and a
+    bad value is a one-line error with exit status 2."""
+
+    def rows(*options: str) -> dict[str, str]:
+        result = subprocess.run(
+            [sys.executable, str(ROOT / "tools" / "profile.py"), weights["torch"], "--size",
+             "64x128", "--level", "3", "--threads", "1", "--repeats", "1", *options],
+            capture_output=True, text=True, timeout=300,
+        )  # fmt: skip
+        assert result.returncode == 0, result.stderr[-2000:]
+        table = result.stdout.split("\n")[2:]
+        return {r.split()[0]: r.split()[1] for r in table if ".conv" in r or ".estimator." in r}
+
+    kernels = rows("--conv", "winograd4")
+    assert {k for n, k in kernels.items() if not n.endswith("a")} == {"winograd"}
+    assert {k for n, k in kernels.items() if n.startswith("pyramid.") and n.endswith("a")} == {
+        "im2col"
+    }
+    assert set(rows("--conv", "im2col").values()) == {"im2col"}
+    planned = rows("--conv", "im2col", "--plan", "L3.estimator.disp4=winograd4")
+    assert planned.pop("L3.estimator.disp4") == "winograd"
+    assert set(planned.values()) == {"im2col"}
+    bad = subprocess.run(
+        [sys.executable, str(ROOT / "tools" / "profile.py"), weights["torch"], "--conv", "fft"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert bad.returncode == 2 and bad.stderr.startswith("error:") and "conv" in bad.stderr

@@ -2,6 +2,7 @@
 """Per-layer profile of the engine, timed by the C library itself.
 
     python tools/profile.py weights.bin [--threads 2] [--level 1] [--size 256x512] [--repeats 30]
+                            [--conv im2col] [--plan PLAN]
 
 Runs the network `repeats` times and prints one row per layer in execution order: name, kernel
 (algorithm and micro-kernel), output shape, multiply-accumulates, median ms, GFLOP/s and share of
@@ -9,7 +10,8 @@ the total; then the median time of whole inferences, measured separately, agains
 rows. A layer's time runs from its start to the barrier that ends it, so it includes load imbalance
 between threads. The layers of a band-fused group (kernel "..., band N": N rows of the group's
 last output a band) run band by band, interleaved; each row sums its layer's share of every band,
-so the group's rows add up to the group's time. $PYDNET_ISA forces an ISA.
+so the group's rows add up to the group's time. $PYDNET_ISA forces an ISA; --conv and --plan are
+load()'s (the algorithm of the stride-1 layers; per-layer algorithms, or "measure").
 """
 
 from __future__ import annotations
@@ -30,6 +32,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--level", type=int, default=1)
     parser.add_argument("--size", type=parse_size, default=(256, 512), help="HxW (256x512)")
     parser.add_argument("--repeats", type=int, default=30)
+    parser.add_argument(
+        "--conv", default=None, help="auto, im2col, winograd, winograd4 or winograd6 ($PYDNET_CONV)"
+    )
+    parser.add_argument("--plan", default=None, help="a Model's .plan, or 'measure'")
     args = parser.parse_args(argv)
 
     import pydnet_engine
@@ -37,7 +43,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", pydnet_engine.UntrainedModelWarning)
-            model = pydnet_engine.load(args.weights, threads=args.threads)
+            model = pydnet_engine.load(
+                args.weights, threads=args.threads, conv=args.conv, plan=args.plan
+            )
         rng = np.random.default_rng(0)
         x = model.prepare((rng.random((*args.size, 3)) * 255).astype(np.uint8), size=args.size)
         result = model.profile(x, args.level, args.repeats)
