@@ -829,6 +829,10 @@ RESIZE_CASES = [
     ((9, 1), (20, 1)),
     ((20, 1), (3, 1)),
     ((1, 9), (5, 1)),
+    # a level-3 disparity to 256x512 (8 rows from each source row) and rows of several column
+    # chunks (256 columns)
+    ((32, 64), (256, 512)),
+    ((40, 300), (97, 700)),
 ]
 
 

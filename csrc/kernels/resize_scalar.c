@@ -31,6 +31,23 @@ static inline float sample(const void *src, size_t offset, size_t c, int32_t for
     return (float)((const uint8_t *)src)[offset + channel] * (1.0f / 255.0f);
 }
 
+/* out[i] = row[x0[i]] + (row[x1[i]] - row[x0[i]]) * fx[i]: one source row blended across. */
+static void blend_row(const float *row, const int32_t *x0, const int32_t *x1, const float *fx,
+                      int32_t n, float *out) {
+    for (int32_t i = 0; i < n; i++) {
+        out[i] = row[x0[i]] + (row[x1[i]] - row[x0[i]]) * fx[i];
+    }
+}
+
+static void swap_rows(int32_t rows[2], float *across[2]) {
+    const int32_t r = rows[0];
+    float *a = across[0];
+    rows[0] = rows[1];
+    across[0] = across[1];
+    rows[1] = r;
+    across[1] = a;
+}
+
 /* Columns whose source coordinates are computed at once, on the stack, then reused by every row
  * of the task (they do not depend on the row). */
 #define COLUMN_CHUNK 256
@@ -58,6 +75,9 @@ void pyd_resize_task(void *context, uint32_t thread, size_t task) {
         for (int32_t i = 0; i < n; i++) {
             source_coord(x_begin + i, j->src_width, j->dst_width, j->mode, &x0[i], &x1[i], &fx[i]);
         }
+        float blended[2][COLUMN_CHUNK];
+        float *across[2] = {blended[0], blended[1]}; /* the source rows `rows` blended across */
+        int32_t rows[2] = {-1, -1};
         for (size_t y = begin; y < end; y++) {
             int32_t y0, y1;
             float fy;
@@ -66,12 +86,24 @@ void pyd_resize_task(void *context, uint32_t thread, size_t task) {
             float *out = j->dst + (y * (size_t)j->dst_width + (size_t)x_begin) * c;
             if (j->format == PYD_INPUT_F32 && c == 1) {
                 /* The disparity, every pass's last step: one float a pixel, no format to test
-                 * per sample; the same arithmetic as below. */
-                const float *s0 = (const float *)j->src + r0, *s1 = (const float *)j->src + r1;
+                 * per sample; the same arithmetic as below, but each source row's horizontal
+                 * blend is kept for the next destination rows that read it (8 of them at level 3:
+                 * the gathers were most of the resize's time), and the vertical one vectorises. */
+                if (y0 != rows[0]) {
+                    if (y0 == rows[1]) {
+                        swap_rows(rows, across);
+                    } else {
+                        blend_row((const float *)j->src + r0, x0, x1, fx, n, across[0]);
+                        rows[0] = y0;
+                    }
+                }
+                if (y1 != rows[1]) {
+                    blend_row((const float *)j->src + r1, x0, x1, fx, n, across[1]);
+                    rows[1] = y1;
+                }
+                const float *top = across[0], *bottom = across[1];
                 for (int32_t i = 0; i < n; i++) {
-                    const float top = s0[x0[i]] + (s0[x1[i]] - s0[x0[i]]) * fx[i];
-                    const float bottom = s1[x0[i]] + (s1[x1[i]] - s1[x0[i]]) * fx[i];
-                    out[i] = top + (bottom - top) * fy;
+                    out[i] = top[i] + (bottom[i] - top[i]) * fy;
                 }
                 continue;
             }
