@@ -489,6 +489,25 @@ def test_conv3x3_column_stacks(kernel, stride, padding):
     check_conv(kernel, x, wt, b, stride, padding, LEAKY, 0.2, threads=(1, 2, 3))
 
 
+@pytest.mark.parametrize("out_h,out_w", [(4, 0), (0, 6), (0, 4)])
+@pytest.mark.parametrize("kernel", KERNEL_PARAMS)
+def test_conv3x3_empty_output(kernel, out_h, out_w):
+    """An empty output map (the model never asks for one; a direct caller may) runs nothing and
+    writes nothing, on the column-stack path (width 6) and the panel path alike: it divided by
+    zero before."""
+    x, wt, b = conv_case(3, 4, 4, 2, 3)
+    shape = ffi.new("pyd_conv3x3_shape *")
+    shape.in_height, shape.in_width, shape.in_channels, shape.in_stride = 4, 4, 2, 2
+    shape.out_height, shape.out_width, shape.out_channels, shape.out_stride = out_h, out_w, 3, 3
+    shape.stride, shape.pad_top, shape.pad_left, shape.activation = 1, 1, 1, LEAKY
+    out = sentinel_buffer(8)
+    for threads in (1, 2):
+        status = lib.pyd_conv3x3_run(
+            kernel.index, shape, ffi.from_buffer(x), fptr(wt), fptr(b), fptr(out), threads
+        )
+        assert status == 0 and is_sentinel(out).all()
+
+
 @pytest.mark.parametrize("order", ["rgb", "bgr"])
 @pytest.mark.parametrize("padding", ["torch", "tf_same"])
 @pytest.mark.parametrize("kernel", KERNEL_PARAMS)

@@ -201,6 +201,10 @@ size_t pyd_conv3x3_job_init(pyd_conv3x3_job *job, int threads) {
     const size_t row_tiles = div_up(width, mr);
     size_t tasks;
     job->segment_tiles = 0;
+    job->groups = 1;
+    if (pixels == 0) {
+        return 0; /* an empty map (only pyd_conv3x3_run can ask for one): nothing to do */
+    }
     if (16 * (row_tiles * mr - width) <= width) {
         /* Column stacks, a task a segment of a row: the longest that fits the scratch, cut into
          * equal segments until there are four tasks a thread where the layer has the rows. */
@@ -233,8 +237,7 @@ size_t pyd_conv3x3_job_init(pyd_conv3x3_job *job, int threads) {
         }
     }
     /* For small layers the output channel blocks split too, so that every thread has work. */
-    job->groups = 1;
-    if (tasks > 0 && tasks < 2 * (size_t)threads) {
+    if (tasks < 2 * (size_t)threads) {
         job->groups = div_up(2 * (size_t)threads, tasks);
         job->groups = job->groups > blocks ? blocks : job->groups;
     }
