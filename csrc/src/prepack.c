@@ -17,20 +17,24 @@
  * faster, and 4x larger); F(4,3) is fastest from 16 to 64 a side (at 16, since the transforms
  * handle partial channel vectors with masked moves, 11% less time for a whole level-3 pass on one
  * thread and 12% on two, in alternating runs), F(6,3) (fewer, larger tiles) by a few percent from
- * 128. Forced Winograd takes F(6,3) from 96 a side, else F(4,3). */
+ * 128. With AVX2 (8 lanes) F(6,3) wins from 64 a side: on a Zen 3 EPYC, F(6,3) on the 64x128 maps
+ * (conv2b and the level-2 decoder) took 3-5% less time for whole level-1 and level-2 passes
+ * on one and on two threads (100 calls of each alternating), for 1.5 MB more packed weights;
+ * F(6,3) at 32 and Winograd at 8 a side gained at most 1-3% there, for 1.7 and 4.1 MB more.
+ * Forced Winograd takes F(6,3) from the same side, else F(4,3). */
 static pyd_conv_algorithm choose_algorithm(const pydnet_model *m, const pyd_conv_layer *c) {
     if (c->stride != 1 || m->conv == PYDNET_CONV_IM2COL) {
         return PYD_CONV_ALGORITHM_IM2COL;
     }
     const int32_t h = m->info.input_height >> c->level, w = m->info.input_width >> c->level;
-    const int32_t side = h < w ? h : w;
+    const int32_t side = h < w ? h : w, f6_side = m->isa == PYDNET_ISA_AVX2 ? 64 : 96;
     switch (m->conv) {
     case PYDNET_CONV_WINOGRAD_F4: return PYD_CONV_ALGORITHM_WINOGRAD_F4;
     case PYDNET_CONV_WINOGRAD_F6: return PYD_CONV_ALGORITHM_WINOGRAD_F6;
     case PYDNET_CONV_WINOGRAD:
-        return side >= 96 ? PYD_CONV_ALGORITHM_WINOGRAD_F6 : PYD_CONV_ALGORITHM_WINOGRAD_F4;
+        return side >= f6_side ? PYD_CONV_ALGORITHM_WINOGRAD_F6 : PYD_CONV_ALGORITHM_WINOGRAD_F4;
     default:
-        return side >= 96   ? PYD_CONV_ALGORITHM_WINOGRAD_F6
+        return side >= f6_side ? PYD_CONV_ALGORITHM_WINOGRAD_F6
                : side >= 16 ? PYD_CONV_ALGORITHM_WINOGRAD_F4
                             : PYD_CONV_ALGORITHM_IM2COL;
     }
