@@ -35,8 +35,8 @@ static pyd_conv_algorithm choose_algorithm(const pydnet_model *m, const pyd_conv
         return side >= f6_side ? PYD_CONV_ALGORITHM_WINOGRAD_F6 : PYD_CONV_ALGORITHM_WINOGRAD_F4;
     default:
         return side >= f6_side ? PYD_CONV_ALGORITHM_WINOGRAD_F6
-               : side >= 16 ? PYD_CONV_ALGORITHM_WINOGRAD_F4
-                            : PYD_CONV_ALGORITHM_IM2COL;
+               : side >= 16      ? PYD_CONV_ALGORITHM_WINOGRAD_F4
+                                 : PYD_CONV_ALGORITHM_IM2COL;
     }
 }
 
