@@ -391,7 +391,8 @@ class Model:
     def profile(self, x: np.ndarray, level: int = 1, repeats: int = 20) -> dict[str, Any]:
         """Per-layer timing measured by the C library (pydnet_profile) on a prepared input:
         {"layers": [{name, kernel, shape, macs, median_ms}, ...], "total_ms": median of whole
-        inferences}. Layer times run from barrier to barrier, all threads included."""
+        inferences, alternating with the profiled ones}. Layer times run from barrier to
+        barrier, all threads included."""
         level = _check_level(level, self.info)
         x = self._check_network_input(x)
         if isinstance(repeats, bool) or not isinstance(repeats, int) or not 1 <= repeats <= 100000:

@@ -77,7 +77,8 @@ def main(argv: list[str] | None = None) -> int:
         f"{2 * macs / (total_rows * 1e6):8.1f}"
     )
     print(
-        f"whole network, median of {args.repeats} separate inferences: {result['total_ms']:.3f} ms "
+        f"whole network, median of {args.repeats} inferences between the profiled ones: "
+        f"{result['total_ms']:.3f} ms "
         f"({2 * macs / (result['total_ms'] * 1e6):.1f} GFLOP/s; rows sum to "
         f"{100 * total_rows / result['total_ms']:.1f}% of it)"
     )

@@ -92,18 +92,24 @@ pydnet_status pydnet_profile(const pydnet_model *model, pydnet_workspace *worksp
     /* One warm-up pass grows the workspace and the caches. */
     status = pyd_run(model, workspace, &frame, height, width, level, out, height, width, NULL,
                      error);
-    for (int32_t r = 0; r < repeats && status == PYDNET_OK; r++) {
-        ps.repeat = r;
-        ps.layer = 0;
-        status = pyd_run(model, workspace, &frame, height, width, level, out, height, width, &obs,
-                         error);
-    }
+    /* The whole passes alternate with the profiled ones (each first in every other round), so
+     * that both sample the same moments of the machine: timed in two runs one after the other,
+     * a host whose speed changed in between made the rows sum to 118% of the total. */
     double *whole = times + (size_t)repeats * (size_t)layers;
     for (int32_t r = 0; r < repeats && status == PYDNET_OK; r++) {
-        const double t0 = now_seconds();
-        status = pyd_run(model, workspace, &frame, height, width, level, out, height, width, NULL,
-                         error);
-        whole[r] = now_seconds() - t0;
+        for (int32_t half = 0; half < 2 && status == PYDNET_OK; half++) {
+            if ((half + r) % 2 == 0) {
+                ps.repeat = r;
+                ps.layer = 0;
+                status = pyd_run(model, workspace, &frame, height, width, level, out, height,
+                                 width, &obs, error);
+            } else {
+                const double t0 = now_seconds();
+                status = pyd_run(model, workspace, &frame, height, width, level, out, height,
+                                 width, NULL, error);
+                whole[r] = now_seconds() - t0;
+            }
+        }
     }
     if (status == PYDNET_OK) {
         double *column = malloc((size_t)repeats * sizeof(double));
