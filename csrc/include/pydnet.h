@@ -318,8 +318,9 @@ PYDNET_API pydnet_status pydnet_infer_frame_in_buffer(const pydnet_model *model,
 /* Profiles inference at `level`: runs it `repeats` times and returns one row per layer in
  * execution order (at most max_rows; *row_count is the number of layers, which may be larger) with
  * the median time of each, and in *total_median_ms the median time of whole pydnet_infer calls
- * measured without the per-layer clock, alternating with the profiled ones. Timing is done in the library (a monotonic clock read when each layer's
- * threads are all done). Allocates for its bookkeeping; not for the hot path. */
+ * measured without the per-layer clock, alternating with the profiled ones. Timing is done in the
+ * library (a monotonic clock read when each layer's threads are all done). Allocates for its
+ * bookkeeping; not for the hot path. */
 PYDNET_API pydnet_status pydnet_profile(const pydnet_model *model, pydnet_workspace *workspace,
                                         const float *image, int32_t height, int32_t width,
                                         int32_t level, int32_t repeats,
