@@ -372,7 +372,8 @@ print((kib("VmHWM") - before) * 1024, lib.pydnet_weights_size(model._handle),
 def test_file_load_never_holds_the_file_and_the_packed_weights_at_once(tmp_path):
     """pydnet_load_from_file gives each tensor's pages back as soon as it is packed, so the load's
     peak stays under the packed weights plus half the file; holding the whole file to the end,
-    it was both (25 MB for PyD-Net, whose Winograd weights take twice the file)."""
+    it would be both (the packed weights are about the file's size: im2col pads the channels,
+    and Winograd layers keep their 3x3 weights untransformed until a pass)."""
     path = tmp_path / "weights.bin"
     path.write_bytes(encode(DEFAULT, seed=5))
     run = subprocess.run(
@@ -382,7 +383,7 @@ def test_file_load_never_holds_the_file_and_the_packed_weights_at_once(tmp_path)
         pytest.skip("this kernel cannot reset the peak resident size")
     assert run.returncode == 0, run.stderr
     grown, packed, size = map(int, run.stdout.split())
-    assert packed > size  # Winograd weights: the case where it matters
+    assert packed >= size * 0.9  # every weight packed, once
     assert grown < packed + size // 2, (grown, packed, size)
 
 

@@ -203,10 +203,48 @@ def test_plan_sets_the_bands_of_chains():
     assert sizes[0] < sizes[1] < sizes[2]
 
 
-def fullest_step_bytes(info, level: int, height: int, width: int) -> tuple[int, int]:
+def winograd_weight_bytes(model) -> dict[str, int]:
+    """The bytes of each Winograd layer's weights as a pass transforms them into the workspace:
+    alpha^2 frequencies of [cin][cout padded to the micro-kernel's width], then a zero row of that
+    width, from the layer's algorithm (the plan), its kernel (a profile) and its channels."""
+    info = model.info
+    algorithms = dict(entry.split("=") for entry in model.plan.split(","))
+    kernels = {
+        row["name"]: row["kernel"] for row in model.profile(random_input(64, 128), 1, 1)["layers"]
+    }
+    widths = {
+        ffi.string(lib.pyd_gemm_ukernel_name(i))
+        .decode()
+        .removeprefix("pyd_f32_gemm_ukernel_"): int(lib.pyd_gemm_ukernel_nr(i))
+        for i in range(lib.pyd_gemm_ukernel_count())
+    }
+    channels = {}
+    for i, c in enumerate(info.encoder_channels, start=1):
+        channels[f"pyramid.conv{i}b"] = (c, c)
+    for k in range(1, info.num_levels + 1):
+        cin = info.encoder_channels[k - 1] + (info.upsampler_channels if k < info.num_levels else 0)
+        for j, c in enumerate(info.decoder_channels):
+            channels[f"L{k}.estimator.disp{j + 3}"] = (cin, c)
+            cin = c
+    sizes = {}
+    for name, algorithm in algorithms.items():
+        if not algorithm.startswith("winograd"):
+            continue
+        alpha = int(algorithm[-1]) + 2
+        (nr,) = [n for kernel, n in widths.items() if kernel in kernels[name]]
+        cin, cout = channels[name]
+        padded = -(-cout // nr) * nr
+        sizes[name] = -(-(alpha * alpha * cin * padded + padded) * 4 // 64) * 64
+    return sizes
+
+
+def fullest_step_bytes(
+    info, level: int, height: int, width: int, weights: dict[str, int]
+) -> tuple[int, int]:
     """The bytes of the maps live at the fullest step of a layer-by-layer pass (the encoder,
     then the decoders from the top level down to `level`), and of all its maps together. A map
-    lives from the step that writes it to the last that reads it; the frame is read in place."""
+    lives from the step that writes it to the last that reads it; the frame is read in place;
+    a Winograd layer's transformed weights (`weights`, by layer name) live during its step."""
     levels = info.num_levels
     maps: dict[str, int] = {}
     steps: list[tuple[str, ...]] = []  # the maps each step reads and writes
@@ -214,18 +252,27 @@ def fullest_step_bytes(info, level: int, height: int, width: int) -> tuple[int, 
     def size(channels: int, i: int) -> int:
         return (height >> i) * (width >> i) * channels * 4
 
+    def transformed(name: str) -> tuple[str, ...]:
+        if name not in weights:
+            return ()
+        maps["weights of " + name] = weights[name]
+        return ("weights of " + name,)
+
     previous: tuple[str, ...] = ()
     for i in range(1, levels + 1):
         c = info.encoder_channels[i - 1]
         upsampled = info.upsampler_channels if level <= i < levels else 0
         maps[f"conv{i}a"], maps[f"concat{i}"] = size(c, i), size(c + upsampled, i)
-        steps += [(*previous, f"conv{i}a"), (f"conv{i}a", f"concat{i}")]
+        steps += [
+            (*previous, f"conv{i}a"),
+            (f"conv{i}a", f"concat{i}", *transformed(f"pyramid.conv{i}b")),
+        ]
         previous = (f"concat{i}",)
     for k in range(levels, level - 1, -1):
         source = f"concat{k}"
         for j, c in enumerate(info.decoder_channels):
             maps[f"L{k}.{j}"] = size(c, k)
-            steps.append((source, f"L{k}.{j}"))
+            steps.append((source, f"L{k}.{j}", *transformed(f"L{k}.estimator.disp{j + 3}")))
             source = f"L{k}.{j}"
         if k > level:
             steps.append((source, f"concat{k - 1}"))  # the upsampler, beside the features
@@ -246,7 +293,8 @@ def fullest_step_bytes(info, level: int, height: int, width: int) -> tuple[int, 
 def test_buffers_that_never_live_together_share_the_workspace(level):
     """The workspace of a layer-by-layer pass is about its fullest step, not every map: at
     least the maps live then (less would overlap two that are), at most those plus the
-    threads' scratch twice over (the layout's slack), under all the maps together."""
+    threads' scratch twice over (the layout's slack), under all the maps together. A Winograd
+    layer's transformed weights are maps of its step."""
     sizes = {}
     for threads in (1, 2):
         model = pydnet_engine.load_bytes(
@@ -254,7 +302,10 @@ def test_buffers_that_never_live_together_share_the_workspace(level):
         )
         assert band_rows(model) == {}
         sizes[threads] = lib.pydnet_workspace_size(model._handle, level, 0, 0)
-    fullest, every = fullest_step_bytes(model.info, level, 256, 512)
+    weights = winograd_weight_bytes(model)
+    # the rule's Winograd layers at 256x512: conv1b-conv4b and the decoders of levels 1-4
+    assert len(weights) == 20
+    fullest, every = fullest_step_bytes(model.info, level, 256, 512, weights)
     scratch = 2 * (sizes[2] - sizes[1])  # both threads' shares
     assert scratch > 0
     assert fullest <= sizes[2] <= fullest + 2 * scratch

@@ -239,8 +239,9 @@ PYDNET_API pydnet_status pydnet_measure_plan(const void *data, size_t size,
                                              int32_t net_width, int32_t rounds, char *plan,
                                              size_t plan_size, pydnet_error *error);
 
-/* Bytes of weights the model holds: every layer's weights packed (Winograd layers transformed)
- * for its algorithm; the file's own copy is not kept. 0 for NULL. */
+/* Bytes of weights the model holds: every layer's weights packed for its micro-kernel (Winograd
+ * layers keep theirs untransformed: each inference transforms a layer's into its workspace as
+ * it reaches it); the file's own copy is not kept. 0 for NULL. */
 PYDNET_API size_t pydnet_weights_size(const pydnet_model *model);
 
 /* A static name for a pydnet_isa: "auto", "scalar", "avx2", "avx512", "neon". */
@@ -298,8 +299,9 @@ PYDNET_API pydnet_status pydnet_infer_frame(const pydnet_model *model, pydnet_wo
                                             pydnet_error *error);
 
 /* Bytes of memory pydnet_infer_frame_in_buffer needs at `level` for a network input of
- * net_height x net_width (0, 0: nominal), whatever the frame's size and format; 0 for invalid
- * arguments. */
+ * net_height x net_width (0, 0: nominal), whatever the frame's size and format (the maps, the
+ * threads' scratch and the transformed weights of the Winograd layers running at once); 0 for
+ * invalid arguments. */
 PYDNET_API size_t pydnet_workspace_size(const pydnet_model *model, int32_t level,
                                         int32_t net_height, int32_t net_width);
 

@@ -14,23 +14,6 @@
  * measured no faster on PyD-Net's layers, and it is workspace memory). */
 #define BLOCK_FLOATS (128u * 1024u)
 
-/* The kernel transforms G (alpha x 3) of F(4,3) and F(6,3), for the points of
- * winograd_transforms.inc. Applied in double at load and rounded once. */
-static const double g4[6][3] = {{1.0 / 4, 0, 0},
-                                {-1.0 / 6, -1.0 / 6, -1.0 / 6},
-                                {-1.0 / 6, 1.0 / 6, -1.0 / 6},
-                                {1.0 / 24, 1.0 / 12, 1.0 / 6},
-                                {1.0 / 24, -1.0 / 12, 1.0 / 6},
-                                {0, 0, 1}};
-static const double g6[8][3] = {{1, 0, 0},
-                                {-2.0 / 9, -2.0 / 9, -2.0 / 9},
-                                {-2.0 / 9, 2.0 / 9, -2.0 / 9},
-                                {1.0 / 90, 1.0 / 45, 2.0 / 45},
-                                {1.0 / 90, -1.0 / 45, 2.0 / 45},
-                                {32.0 / 45, 16.0 / 45, 8.0 / 45},
-                                {32.0 / 45, -16.0 / 45, 8.0 / 45},
-                                {0, 0, 1}};
-
 static size_t div_up(size_t a, size_t b) { return (a + b - 1) / b; }
 
 static size_t alpha_of(int32_t m) { return (size_t)m + 2; }
@@ -44,29 +27,51 @@ size_t pyd_wino_packed_floats(int32_t m, int32_t in_channels, int32_t out_channe
     return a * a * blocks * (size_t)in_channels * nr + blocks * nr;
 }
 
-void pyd_wino_pack(int32_t m, int32_t in_channels, int32_t out_channels, uint32_t nr,
-                   const float *weights_oihw, float *packed) {
-    const size_t a = alpha_of(m), cin = (size_t)in_channels, cout = (size_t)out_channels;
-    const size_t blocks = div_up(cout, nr), plane = blocks * cin * nr;
-    const double(*g)[3] = m == 4 ? g4 : g6;
-    memset(packed, 0, pyd_wino_packed_floats(m, in_channels, out_channels, nr) * sizeof(float));
+size_t pyd_wino_raw_floats(int32_t in_channels, int32_t out_channels, uint32_t nr) {
+    return div_up((size_t)out_channels, nr) * (size_t)in_channels * 9 * nr;
+}
+
+void pyd_wino_pack_raw(int32_t in_channels, int32_t out_channels, uint32_t nr,
+                       const float *weights_oihw, float *raw) {
+    const size_t cin = (size_t)in_channels, cout = (size_t)out_channels;
+    memset(raw, 0, pyd_wino_raw_floats(in_channels, out_channels, nr) * sizeof(float));
     for (size_t co = 0; co < cout; co++) {
         for (size_t ci = 0; ci < cin; ci++) {
-            const float *w = weights_oihw + (co * cin + ci) * 9;
-            double gw[8][3]; /* G w */
-            for (size_t i = 0; i < a; i++) {
-                for (size_t j = 0; j < 3; j++) {
-                    gw[i][j] = g[i][0] * w[j] + g[i][1] * w[3 + j] + g[i][2] * w[6 + j];
-                }
-            }
-            for (size_t i = 0; i < a; i++) {
-                for (size_t j = 0; j < a; j++) {
-                    const double u = gw[i][0] * g[j][0] + gw[i][1] * g[j][1] + gw[i][2] * g[j][2];
-                    packed[(i * a + j) * plane + (co / nr) * cin * nr + ci * nr + co % nr] =
-                        (float)u;
-                }
+            for (size_t k = 0; k < 9; k++) {
+                raw[(((co / nr) * cin + ci) * 9 + k) * nr + co % nr] =
+                    weights_oihw[(co * cin + ci) * 9 + k];
             }
         }
+    }
+}
+
+/* Input channels a weights task transforms: its column pass (WEIGHT_CHUNK * 3 * alpha * nr
+ * doubles, 96 KiB at nr = 32) stays in L2 until the row pass reads it. */
+#define WEIGHT_CHUNK 16u
+
+size_t pyd_wino_weights_scratch_floats(int32_t m, uint32_t nr) {
+    return WEIGHT_CHUNK * 3 * alpha_of(m) * nr * (sizeof(double) / sizeof(float));
+}
+
+size_t pyd_wino_weights_job_init(const pyd_wino_weights_job *job) {
+    return div_up((size_t)job->out_channels, job->nr) *
+           div_up((size_t)job->in_channels, WEIGHT_CHUNK);
+}
+
+/* Task t: input channels [k * WEIGHT_CHUNK, ...) of block t / chunks, k = t % chunks; the
+ * block's first task also zeroes its lanes of the zero row. */
+void pyd_wino_weights_task(void *context, uint32_t thread, size_t task) {
+    const pyd_wino_weights_job *job = context;
+    const size_t a = alpha_of(job->transforms->m), cin = (size_t)job->in_channels;
+    const size_t nr = job->nr, blocks = div_up((size_t)job->out_channels, nr);
+    const size_t plane = blocks * cin * nr, chunks = div_up(cin, WEIGHT_CHUNK);
+    const size_t jb = task / chunks, begin = task % chunks * WEIGHT_CHUNK;
+    const size_t end = begin + WEIGHT_CHUNK < cin ? begin + WEIGHT_CHUNK : cin;
+    job->transforms->weights(job->raw + jb * cin * 9 * nr, nr, plane, begin, end,
+                             job->scratch + job->scratch_stride * thread,
+                             job->packed + jb * cin * nr);
+    if (begin == 0) {
+        memset(job->packed + a * a * plane + jb * nr, 0, nr * sizeof(float));
     }
 }
 
@@ -162,23 +167,35 @@ int32_t pyd_conv3x3_winograd_run(int32_t m, int32_t ukernel, const pyd_conv3x3_s
         shape->stride != 1 || shape->in_format != PYD_INPUT_F32 || shape->in_row_stride != 0) {
         return -1;
     }
+    const pyd_wino_transforms *transforms = pyd_select_winograd(uk->isa, m);
+    const size_t raw_floats = pyd_wino_raw_floats(shape->in_channels, shape->out_channels, uk->nr);
     const size_t packed_floats =
         pyd_wino_packed_floats(m, shape->in_channels, shape->out_channels, uk->nr);
-    const size_t per_thread =
+    const size_t conv_scratch =
         pyd_wino_scratch_floats(m, shape->in_channels, shape->out_channels, uk->mr);
-    /* The scratch starts at the next 64-byte boundary after the packed weights. */
-    const size_t scratch_at = (packed_floats + 15) / 16 * 16;
-    float *packed = pyd_aligned_alloc((scratch_at + per_thread * (size_t)threads) * sizeof(float));
-    if (packed == NULL) {
+    const size_t weights_scratch = pyd_wino_weights_scratch_floats(m, uk->nr);
+    const size_t per_thread = conv_scratch > weights_scratch ? conv_scratch : weights_scratch;
+    /* The compact weights, the transformed ones, then the scratch, each 64-byte aligned. */
+    const size_t packed_at = (raw_floats + 15) / 16 * 16;
+    const size_t scratch_at = packed_at + (packed_floats + 15) / 16 * 16;
+    float *raw = pyd_aligned_alloc((scratch_at + per_thread * (size_t)threads) * sizeof(float));
+    if (raw == NULL) {
         return -1;
     }
-    pyd_wino_pack(m, shape->in_channels, shape->out_channels, uk->nr, weights_oihw, packed);
-    pyd_wino_job job = {.transforms = pyd_select_winograd(uk->isa, m), .shape = shape,
-                        .ukernel = uk, .input = input, .packed = packed, .bias = bias,
-                        .output = output, .scratch = packed + scratch_at,
-                        .scratch_stride = per_thread};
+    float *packed = raw + packed_at;
+    pyd_wino_pack_raw(shape->in_channels, shape->out_channels, uk->nr, weights_oihw, raw);
+    pyd_wino_weights_job weights = {.transforms = transforms,
+                                    .in_channels = shape->in_channels,
+                                    .out_channels = shape->out_channels, .nr = uk->nr,
+                                    .raw = raw, .packed = packed, .scratch = raw + scratch_at,
+                                    .scratch_stride = per_thread};
+    pyd_threadpool_run((uint32_t)threads, pyd_wino_weights_task, &weights,
+                       pyd_wino_weights_job_init(&weights));
+    pyd_wino_job job = {.transforms = transforms, .shape = shape, .ukernel = uk, .input = input,
+                        .packed = packed, .bias = bias, .output = output,
+                        .scratch = raw + scratch_at, .scratch_stride = per_thread};
     const size_t tasks = pyd_wino_job_init(&job, threads);
     pyd_threadpool_run((uint32_t)threads, pyd_wino_task, &job, tasks);
-    pyd_aligned_free(packed);
+    pyd_aligned_free(raw);
     return 0;
 }

@@ -125,6 +125,13 @@ typedef void pyd_wino_input_fn(const pyd_conv3x3_shape *s, const float *input, s
 typedef void pyd_wino_output_fn(const pyd_conv3x3_shape *s, const float *m, size_t ldm, size_t ld,
                                 size_t first, size_t count, int32_t tiles_x, const float *bias,
                                 float *output);
+/* weights: U = G w G^T for one block of nr output channels (a micro-kernel's width, a multiple
+ *          of VL) and input channels [ci_begin, ci_end): raw is the block's compact weights
+ *          [cin][9][nr] (pyd_wino_pack_raw), frequency (i, j) of input channel ci goes to
+ *          u + (i * alpha + j) * plane + ci * nr, and scratch (8-byte aligned) holds
+ *          (ci_end - ci_begin) * 3 * alpha * nr doubles. */
+typedef void pyd_wino_weights_fn(const float *raw, size_t nr, size_t plane, size_t ci_begin,
+                                 size_t ci_end, void *scratch, float *u);
 
 typedef struct pyd_gemm_ukernel {
     int32_t isa;            /* a pydnet_isa */
@@ -138,12 +145,14 @@ typedef struct pyd_wino_transforms {
     int32_t m;              /* the output tile: F(m x m, 3 x 3), 4 or 6 */
     pyd_wino_input_fn *input;
     pyd_wino_output_fn *output;
+    pyd_wino_weights_fn *weights;
 } pyd_wino_transforms;
 
 #define PYD_GEMM_UKERNEL(isa, fn, mr, nr) pyd_gemm_ukernel_fn fn;
 #define PYD_WINO_TRANSFORMS(isa, suffix)                                                          \
     pyd_wino_input_fn pyd_wino4_input__##suffix, pyd_wino6_input__##suffix;                       \
-    pyd_wino_output_fn pyd_wino4_output__##suffix, pyd_wino6_output__##suffix;
+    pyd_wino_output_fn pyd_wino4_output__##suffix, pyd_wino6_output__##suffix;                    \
+    pyd_wino_weights_fn pyd_wino4_weights__##suffix, pyd_wino6_weights__##suffix;
 #include "kernels.inc"
 #undef PYD_GEMM_UKERNEL
 #undef PYD_WINO_TRANSFORMS
@@ -205,22 +214,38 @@ typedef struct pyd_conv3x3_job {
 size_t pyd_conv3x3_job_init(pyd_conv3x3_job *job, int threads);
 void pyd_conv3x3_task(void *job, uint32_t thread, size_t task);
 
-/* Winograd F(m, 3) layers (conv3x3_winograd.c): weights transformed in double at load
- * (U = G w G^T) and packed per frequency as [ceil(cout / nr)][cin][nr], then a zero row; scratch
- * per thread for the block buffers. A job has the layer's unpadded bias and the transforms (m
- * included) of the micro-kernel's ISA, both resolved at load. Stride 1, dense float rows
- * (in_row_stride 0) only. */
+/* Winograd F(m, 3) layers (conv3x3_winograd.c). A model keeps each layer's 3x3 weights compact,
+ * [ceil(cout / nr)][cin][9][nr] (pyd_wino_pack_raw: 9 floats a kernel, where the transformed
+ * ones take 36 or 64), and every pass transforms them (U = G w G^T, a weights job) into its
+ * workspace, packed per frequency as [ceil(cout / nr)][cin][nr] then a zero row
+ * (pyd_wino_packed_floats), just before the layer runs. Scratch per thread for the block
+ * buffers. A job has the layer's unpadded bias and the transforms (m included) of the
+ * micro-kernel's ISA, both resolved at load. Stride 1, dense float rows (in_row_stride 0) only. */
+size_t pyd_wino_raw_floats(int32_t in_channels, int32_t out_channels, uint32_t nr);
+void pyd_wino_pack_raw(int32_t in_channels, int32_t out_channels, uint32_t nr,
+                       const float *weights_oihw, float *raw);
 size_t pyd_wino_packed_floats(int32_t m, int32_t in_channels, int32_t out_channels, uint32_t nr);
-void pyd_wino_pack(int32_t m, int32_t in_channels, int32_t out_channels, uint32_t nr,
-                   const float *weights_oihw, float *packed);
 size_t pyd_wino_scratch_floats(int32_t m, int32_t in_channels, int32_t out_channels, uint32_t mr);
+size_t pyd_wino_weights_scratch_floats(int32_t m, uint32_t nr);
+
+typedef struct pyd_wino_weights_job {
+    const pyd_wino_transforms *transforms;
+    int32_t in_channels, out_channels;
+    uint32_t nr;
+    const float *raw;           /* pyd_wino_pack_raw */
+    float *packed;              /* pyd_wino_packed_floats */
+    float *scratch;             /* pyd_wino_weights_scratch_floats a thread, scratch_stride apart */
+    size_t scratch_stride;
+} pyd_wino_weights_job;
+size_t pyd_wino_weights_job_init(const pyd_wino_weights_job *job);
+void pyd_wino_weights_task(void *job, uint32_t thread, size_t task);
 
 typedef struct pyd_wino_job {
     const pyd_wino_transforms *transforms;
     const pyd_conv3x3_shape *shape;
     const pyd_gemm_ukernel *ukernel;
     const float *input;
-    const float *packed;        /* pyd_wino_pack for ukernel */
+    const float *packed;        /* transformed by a weights job for ukernel */
     const float *bias;
     float *output;
     float *scratch;             /* pyd_wino_scratch_floats a thread, scratch_stride apart */

@@ -17,4 +17,13 @@
 #define VMULS(a, s) _mm256_mul_ps(a, _mm256_set1_ps(s))
 #define VFMAS(a, b, s) _mm256_fmadd_ps(b, _mm256_set1_ps(s), a) /* a + b * s */
 #define VLEAKY(x, alpha) _mm256_max_ps(x, _mm256_mul_ps(x, _mm256_set1_ps(alpha)))
+#define DVEC __m256d
+#define DVL 4
+#define DLOAD(p) _mm256_loadu_pd(p)
+#define DSTORE(p, v) _mm256_storeu_pd(p, v)
+#define DLOADF(p) _mm256_cvtps_pd(_mm_loadu_ps(p))
+#define DSTOREF(p, v) _mm_storeu_ps(p, _mm256_cvtpd_ps(v)) /* rounded to nearest */
+#define DADD(a, b) _mm256_add_pd(a, b)
+#define DSUB(a, b) _mm256_sub_pd(a, b)
+#define DMULS(a, s) _mm256_mul_pd(a, _mm256_set1_pd(s))
 #include "winograd_transforms.inc"

@@ -15,4 +15,13 @@
 #define VMULS(a, s) _mm512_mul_ps(a, _mm512_set1_ps(s))
 #define VFMAS(a, b, s) _mm512_fmadd_ps(b, _mm512_set1_ps(s), a) /* a + b * s */
 #define VLEAKY(x, alpha) _mm512_max_ps(x, _mm512_mul_ps(x, _mm512_set1_ps(alpha)))
+#define DVEC __m512d
+#define DVL 8
+#define DLOAD(p) _mm512_loadu_pd(p)
+#define DSTORE(p, v) _mm512_storeu_pd(p, v)
+#define DLOADF(p) _mm512_cvtps_pd(_mm256_loadu_ps(p))
+#define DSTOREF(p, v) _mm256_storeu_ps(p, _mm512_cvtpd_ps(v)) /* rounded to nearest */
+#define DADD(a, b) _mm512_add_pd(a, b)
+#define DSUB(a, b) _mm512_sub_pd(a, b)
+#define DMULS(a, s) _mm512_mul_pd(a, _mm512_set1_pd(s))
 #include "winograd_transforms.inc"

@@ -36,6 +36,40 @@ static inline pyd_vec4 vec4_leaky(pyd_vec4 a, float alpha) {
     return a;
 }
 
+/* And a 2-lane vector of doubles for the kernel transform. */
+typedef struct {
+    double v[2];
+} pyd_dvec2;
+
+static inline pyd_dvec2 dvec2_load(const double *p) {
+    pyd_dvec2 r = {{p[0], p[1]}};
+    return r;
+}
+static inline void dvec2_store(double *p, pyd_dvec2 a) {
+    p[0] = a.v[0];
+    p[1] = a.v[1];
+}
+static inline pyd_dvec2 dvec2_loadf(const float *p) {
+    pyd_dvec2 r = {{p[0], p[1]}};
+    return r;
+}
+static inline void dvec2_storef(float *p, pyd_dvec2 a) {
+    p[0] = (float)a.v[0];
+    p[1] = (float)a.v[1];
+}
+static inline pyd_dvec2 dvec2_add(pyd_dvec2 a, pyd_dvec2 b) {
+    for (int i = 0; i < 2; i++) a.v[i] += b.v[i];
+    return a;
+}
+static inline pyd_dvec2 dvec2_sub(pyd_dvec2 a, pyd_dvec2 b) {
+    for (int i = 0; i < 2; i++) a.v[i] -= b.v[i];
+    return a;
+}
+static inline pyd_dvec2 dvec2_muls(pyd_dvec2 a, double s) {
+    for (int i = 0; i < 2; i++) a.v[i] *= s;
+    return a;
+}
+
 #define PYD_WINO_SUFFIX scalar
 #define VEC pyd_vec4
 #define VL 4
@@ -47,4 +81,13 @@ static inline pyd_vec4 vec4_leaky(pyd_vec4 a, float alpha) {
 #define VMULS(a, s) vec4_muls(a, s)
 #define VFMAS(a, b, s) vec4_fmas(a, b, s)
 #define VLEAKY(x, alpha) vec4_leaky(x, alpha)
+#define DVEC pyd_dvec2
+#define DVL 2
+#define DLOAD(p) dvec2_load(p)
+#define DSTORE(p, v) dvec2_store(p, v)
+#define DLOADF(p) dvec2_loadf(p)
+#define DSTOREF(p, v) dvec2_storef(p, v)
+#define DADD(a, b) dvec2_add(a, b)
+#define DSUB(a, b) dvec2_sub(a, b)
+#define DMULS(a, s) dvec2_muls(a, s)
 #include "winograd_transforms.inc"

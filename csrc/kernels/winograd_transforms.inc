@@ -1,7 +1,9 @@
 /*
- * Winograd F(4x4, 3x3) and F(6x6, 3x3) input and output transforms (Lavin & Gray, CVPR 2016),
- * written once on a small vector layer that each including file defines for its ISA (VEC, VL
- * lanes, VLOAD, VSTORE, VADD, VSUB, VMULS, VFMAS, VZERO) and compiles with its own flags only.
+ * Winograd F(4x4, 3x3) and F(6x6, 3x3) input, output and kernel transforms (Lavin & Gray, CVPR
+ * 2016), * written once on a small vector layer that each including file defines for its ISA (VEC, VL
+ * lanes, VLOAD, VSTORE, VADD, VSUB, VMULS, VFMAS, VZERO; for the kernel transform, in double,
+ * DVEC, DVL lanes, DLOAD, DSTORE, DLOADF and DSTOREF from and to floats, DADD, DSUB, DMULS) and
+ * compiles with its own flags only.
  * Channels are the vector lanes (NHWC): one tile is transformed VL channels at a time, columns
  * first, then rows, with the matrices below factored by hand so that shared terms are computed
  * once.
@@ -15,7 +17,10 @@
  *          0 -2 4 5/2 -5 -1/2 1 0; 0 -1 0 21/4 0 -21/4 0 1]
  *   A^T = [1 1 1 1 1 1 1 0; 0 1 -1 2 -2 1/2 -1/2 0; 0 1 1 4 4 1/4 1/4 0;
  *          0 1 -1 8 -8 1/8 -1/8 0; 0 1 1 16 16 1/16 1/16 0; 0 1 -1 32 -32 1/32 -1/32 1]
- * (The kernel transforms G are applied once at load, in double: conv3x3_winograd.c.)
+ * and the kernel transforms G (alpha x 3), applied to each pass's weights (U = G w G^T):
+ *   F(4,3): G = [1/4 0 0; -1/6 -1/6 -1/6; -1/6 1/6 -1/6; 1/24 1/12 1/6; 1/24 -1/12 1/6; 0 0 1]
+ *   F(6,3): G = [1 0 0; -2/9 -2/9 -2/9; -2/9 2/9 -2/9; 1/90 1/45 2/45; 1/90 -1/45 2/45;
+ *                32/45 16/45 8/45; 32/45 -16/45 8/45; 0 0 1]
  */
 #include <string.h>
 
@@ -86,6 +91,35 @@ static inline void at6_1d(const VEC m[8], VEC y[6]) {
     y[3] = VFMAS(VFMAS(a2, b2, 8.0f), c2, 0.125f);
     y[4] = VFMAS(VFMAS(a1, b1, 16.0f), c1, 0.0625f);
     y[5] = VADD(VFMAS(VFMAS(a2, b2, 32.0f), c2, 0.03125f), m[7]);
+}
+
+/* u = G x for F(4,3), in double: three inputs, six outputs; the rows of opposite points share
+ * their even and odd parts. */
+static inline void g4_1d(const DVEC x[3], DVEC u[6]) {
+    const DVEC e = DADD(x[0], x[2]);
+    const DVEC t = DADD(DMULS(x[0], 1.0 / 24), DMULS(x[2], 1.0 / 6)), s = DMULS(x[1], 1.0 / 12);
+    u[0] = DMULS(x[0], 0.25);
+    u[1] = DMULS(DADD(e, x[1]), -1.0 / 6);
+    u[2] = DMULS(DSUB(e, x[1]), -1.0 / 6);
+    u[3] = DADD(t, s);
+    u[4] = DSUB(t, s);
+    u[5] = x[2];
+}
+
+/* u = G x for F(6,3), in double: three inputs, eight outputs. */
+static inline void g6_1d(const DVEC x[3], DVEC u[8]) {
+    const DVEC e = DADD(x[0], x[2]);
+    const DVEC t1 = DADD(DMULS(x[0], 1.0 / 90), DMULS(x[2], 2.0 / 45)), s1 = DMULS(x[1], 1.0 / 45);
+    const DVEC t2 = DADD(DMULS(x[0], 32.0 / 45), DMULS(x[2], 8.0 / 45));
+    const DVEC s2 = DMULS(x[1], 16.0 / 45);
+    u[0] = x[0];
+    u[1] = DMULS(DADD(e, x[1]), -2.0 / 9);
+    u[2] = DMULS(DSUB(e, x[1]), -2.0 / 9);
+    u[3] = DADD(t1, s1);
+    u[4] = DSUB(t1, s1);
+    u[5] = DADD(t2, s2);
+    u[6] = DSUB(t2, s2);
+    u[7] = x[2];
 }
 
 /* VL floats from p, the first n of them (the rest zero); an ISA with masked moves defines
@@ -255,7 +289,48 @@ static inline void store_n(float *p, VEC v, size_t n) {
         }                                                                                         \
     }
 
+/* Weight transform of input channels [ci_begin, ci_end) of a block (pyd_wino_weights_fn), in
+ * double and rounded once to float, as accurate as the transform at load it replaced (whose
+ * float version gave some outputs half again its error against a float64 reference): the column
+ * pass of all of them into tmp first, [ci][i][3][nr] doubles, then frequency row i of each in
+ * turn, so that the stores run along alpha streams at a time; storing all alpha^2 frequencies of
+ * one channel at once (64 streams a plane apart) took twice as long. */
+#define DEFINE_WEIGHTS(M, A, G1D)                                                                 \
+    void NAME(pyd_wino##M##_weights)(const float *raw, size_t nr, size_t plane, size_t ci_begin,  \
+                                     size_t ci_end, void *scratch, float *u) {                    \
+        double *tmp = scratch;                                                                    \
+        for (size_t ci = ci_begin; ci < ci_end; ci++) {                                           \
+            const float *w = raw + ci * 9 * nr;                                                   \
+            double *t = tmp + (ci - ci_begin) * 3 * (A) * nr;                                     \
+            for (size_t l = 0; l < nr; l += DVL) {                                                \
+                for (size_t j = 0; j < 3; j++) { /* kernel column j: taps (0..2, j) */            \
+                    const DVEC x[3] = {DLOADF(w + j * nr + l), DLOADF(w + (3 + j) * nr + l),      \
+                                       DLOADF(w + (6 + j) * nr + l)};                             \
+                    DVEC g[A];                                                                    \
+                    G1D(x, g);                                                                    \
+                    for (size_t i = 0; i < (A); i++) DSTORE(t + (i * 3 + j) * nr + l, g[i]);      \
+                }                                                                                 \
+            }                                                                                     \
+        }                                                                                         \
+        for (size_t i = 0; i < (A); i++) {                                                        \
+            float *row = u + i * (A) * plane;                                                     \
+            for (size_t ci = ci_begin; ci < ci_end; ci++) {                                       \
+                const double *t = tmp + ((ci - ci_begin) * (A) + i) * 3 * nr;                     \
+                for (size_t l = 0; l < nr; l += DVL) {                                            \
+                    const DVEC x[3] = {DLOAD(t + l), DLOAD(t + nr + l), DLOAD(t + 2 * nr + l)};   \
+                    DVEC g[A];                                                                    \
+                    G1D(x, g);                                                                    \
+                    for (size_t j = 0; j < (A); j++) {                                            \
+                        DSTOREF(row + j * plane + ci * nr + l, g[j]);                             \
+                    }                                                                             \
+                }                                                                                 \
+            }                                                                                     \
+        }                                                                                         \
+    }
+
 DEFINE_INPUT(4, 6, bt4_1d)
 DEFINE_OUTPUT(4, 6, at4_1d)
 DEFINE_INPUT(6, 8, bt6_1d)
 DEFINE_OUTPUT(6, 8, at6_1d)
+DEFINE_WEIGHTS(4, 6, g4_1d)
+DEFINE_WEIGHTS(6, 8, g6_1d)

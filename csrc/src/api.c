@@ -154,8 +154,9 @@ pydnet_status pydnet_load_from_memory(const void *data, size_t size, const pydne
 
 /* The file's bytes during a load. On Linux they are read into a private anonymous mapping whose
  * pages are given back as soon as the tensors on them are packed, so that the file and the
- * packed weights (2x its size with Winograd) are never resident at once: loading PyD-Net peaked
- * at 25 MB before, with the whole file held to the end. Elsewhere, plain malloc. */
+ * packed weights (about its size) are never both resident whole: with the whole file held to
+ * the end, loading PyD-Net peaked at 25 MB when Winograd weights were transformed at load (2x
+ * the file). Elsewhere, plain malloc. */
 static uint8_t *file_buffer(size_t size) {
 #if defined(__linux__)
     void *p = mmap(NULL, size, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);

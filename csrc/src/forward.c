@@ -79,24 +79,43 @@ static pyd_conv3x3_shape conv_shape(const run_context *rc, const pyd_step *st) {
     };
 }
 
-/* Runs layer c on shape s (which must outlive the call) from `in` into `out`, on the model's
- * threads. */
-static void run_conv(const run_context *rc, const pyd_conv_layer *c, const pyd_conv3x3_shape *s,
-                     const void *in, float *out) {
+/* The weights a conv step runs on: a Winograd layer's transformed into the workspace (they are
+ * the compact 3x3 ones in the model: model.h), an im2col layer's as packed. */
+static const float *step_weights(const run_context *rc, const pyd_step *st) {
+    const pyd_conv_layer *c = st->conv;
+    if (c->winograd == NULL) {
+        return c->packed;
+    }
+    const pydnet_model *m = rc->model;
+    float *packed = buffer_at(rc, st->weights);
+    pyd_wino_weights_job job = {.transforms = c->winograd, .in_channels = c->in_channels,
+                                .out_channels = c->out_channels, .nr = c->ukernel->nr,
+                                .raw = c->packed, .packed = packed,
+                                .scratch = buffer_at(rc, rc->plan->scratch),
+                                .scratch_stride = (size_t)rc->plan->scratch_per_thread};
+    pyd_threadpool_parallelize(m->pool, pyd_wino_weights_task, &job,
+                               pyd_wino_weights_job_init(&job));
+    return packed;
+}
+
+/* Runs layer c with `weights` (step_weights) on shape s (which must outlive the call) from `in`
+ * into `out`, on the model's threads. */
+static void run_conv(const run_context *rc, const pyd_conv_layer *c, const float *weights,
+                     const pyd_conv3x3_shape *s, const void *in, float *out) {
     const pydnet_model *m = rc->model;
     float *scratch = buffer_at(rc, rc->plan->scratch);
     const size_t scratch_stride = (size_t)rc->plan->scratch_per_thread;
     step_job job;
     if (c->winograd != NULL) {
         job.wino = (pyd_wino_job){.transforms = c->winograd, .shape = s, .ukernel = c->ukernel,
-                                  .input = in, .packed = c->packed, .bias = c->bias,
+                                  .input = in, .packed = weights, .bias = c->bias,
                                   .output = out, .scratch = scratch,
                                   .scratch_stride = scratch_stride};
         pyd_threadpool_parallelize(m->pool, pyd_wino_task, &job,
                                    pyd_wino_job_init(&job.wino, m->threads));
     } else {
         job.conv = (pyd_conv3x3_job){.shape = s, .ukernel = c->ukernel, .input = in,
-                                     .packed = c->packed, .output = out, .scratch = scratch,
+                                     .packed = weights, .output = out, .scratch = scratch,
                                      .scratch_stride = scratch_stride};
         pyd_threadpool_parallelize(m->pool, pyd_conv3x3_task, &job,
                                    pyd_conv3x3_job_init(&job.conv, m->threads));
@@ -117,7 +136,7 @@ static void run_step(const run_context *rc, const pyd_step *st) {
     switch (st->kind) {
     case PYD_STEP_CONV: {
         const pyd_conv3x3_shape s = conv_shape(rc, st);
-        run_conv(rc, st->conv, &s, in, out);
+        run_conv(rc, st->conv, step_weights(rc, st), &s, in, out);
         return;
     }
     case PYD_STEP_DECONV: {
@@ -167,15 +186,21 @@ static const void *input_row(const pyd_conv3x3_shape *s, const void *base, int32
     return (const uint8_t *)base + (size_t)row * per_row * element;
 }
 
-/* A band-fused group (plan.h), band after band: in each, every member first moves the rows its
- * band buffer keeps to the front, then computes its new rows from the rows of its input the
- * schedule kept. */
+/* A band-fused group (plan.h): every member's weights first, then band after band: in each,
+ * every member first moves the rows its band buffer keeps to the front, then computes its new
+ * rows from the rows of its input the schedule kept. */
 static void run_group(const run_context *rc, const pyd_band_group *g) {
     const pyd_step *steps = rc->plan->steps + g->first;
     const int32_t count = g->count, height = steps[count - 1].out_height;
     const pyd_observer *obs = rc->observer;
     int32_t first[PYD_MAX_BAND_STEPS] = {0}, done[PYD_MAX_BAND_STEPS] = {0};
     double seconds[PYD_MAX_BAND_STEPS] = {0};
+    const float *weights[PYD_MAX_BAND_STEPS];
+    for (int32_t j = 0; j < count; j++) {
+        const double t0 = observer_now(obs);
+        weights[j] = step_weights(rc, &steps[j]);
+        seconds[j] = observer_now(obs) - t0;
+    }
     for (int32_t end = 0; end < height;) {
         end = end + g->band < height ? end + g->band : height;
         int32_t was_first[PYD_MAX_BAND_STEPS], was_done[PYD_MAX_BAND_STEPS];
@@ -205,7 +230,7 @@ static void run_group(const run_context *rc, const pyd_band_group *g) {
                 s.in_height = hi - lo;
                 s.out_height = done[j] - was_done[j];
                 s.pad_top = lo - top;
-                run_conv(rc, st->conv, &s, in,
+                run_conv(rc, st->conv, weights[j], &s, in,
                          out + (size_t)(was_done[j] - (j + 1 < count ? first[j] : 0)) * out_row);
             }
             seconds[j] += observer_now(obs) - t0;

@@ -20,7 +20,7 @@ typedef struct pyd_conv_layer {
     const pyd_gemm_ukernel *ukernel;    /* for this layer's width and the model's ISA */
     const pyd_wino_transforms *winograd; /* the algorithm's transforms on ukernel's ISA; NULL for
                                             im2col */
-    float *packed;          /* pyd_conv3x3_pack or pyd_wino_pack for ukernel, in the arena */
+    float *packed;          /* pyd_conv3x3_pack or pyd_wino_pack_raw for ukernel, in the arena */
     float *bias;            /* the bias alone (Winograd applies it in the output transform) */
 } pyd_conv_layer;
 

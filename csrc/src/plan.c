@@ -14,10 +14,13 @@ static uint64_t align_up(uint64_t n) {
 static uint64_t max_size(uint64_t a, uint64_t b) { return a > b ? a : b; }
 
 static size_t conv_scratch(const pyd_conv_layer *c) {
-    return c->algorithm != PYD_CONV_ALGORITHM_IM2COL
-               ? pyd_wino_scratch_floats((int32_t)c->algorithm, c->in_channels, c->out_channels,
-                                         c->ukernel->mr)
-               : pyd_conv3x3_scratch_floats(c->in_channels, c->ukernel->mr);
+    if (c->algorithm == PYD_CONV_ALGORITHM_IM2COL) {
+        return pyd_conv3x3_scratch_floats(c->in_channels, c->ukernel->mr);
+    }
+    const size_t blocks = pyd_wino_scratch_floats((int32_t)c->algorithm, c->in_channels,
+                                                  c->out_channels, c->ukernel->mr);
+    const size_t weights = pyd_wino_weights_scratch_floats((int32_t)c->algorithm, c->ukernel->nr);
+    return blocks > weights ? blocks : weights;
 }
 
 /* Output size and leading pad of a 3x3 convolution under a padding convention. */
@@ -164,8 +167,9 @@ void pyd_band_schedule(const pyd_step *steps, int32_t count, int32_t end, int32_
  * same time may share bytes. Until the layout, a step's `in` and `out` name a region and a byte
  * offset inside it (ref()); pyd_make_plan turns them into workspace offsets at the end. Regions:
  * per level its concat buffer, its conv{i}a output and its decoder's four outputs, a band region
- * per fused group, the resized frame, the threads' scratch and the head's output. */
-#define MAX_REGIONS (6 * PYDNET_MAX_LEVELS + 2 * PYDNET_MAX_LEVELS + 3)
+ * per fused group, the resized frame, the threads' scratch, the head's output, and the
+ * transformed weights of each Winograd step. */
+#define MAX_REGIONS (6 * PYDNET_MAX_LEVELS + 2 * PYDNET_MAX_LEVELS + 3 + PYD_MAX_STEPS)
 #define REF_SHIFT 48
 
 typedef struct region {
@@ -484,22 +488,34 @@ void pyd_make_plan(const pydnet_model *m, int32_t height, int32_t width, int32_t
     s->out_channels = s->out_stride = 1;
 
     /* Lifetimes: a group's members run band by band, interleaved, so every buffer a member uses
-     * lives through the whole group. The resized frame lives until the first layer has read it
-     * (the pass resizes it before the first step); the scratch, throughout. */
+     * lives through the whole group, its transformed weights too. The resized frame lives until
+     * the first layer has read it (the pass resizes it before the first step); the scratch,
+     * throughout. */
     for (int32_t i = 0; i < p->step_count; i++) {
-        const pyd_step *st = &p->steps[i];
+        pyd_step *st = &p->steps[i];
         const pyd_band_group *g = st->group >= 0 ? &p->groups[st->group] : NULL;
         const int32_t from = g != NULL ? g->first : i;
         const int32_t to = g != NULL ? g->first + g->count - 1 : i;
         use(&l, st->in == PYD_PLAN_INPUT && input_region >= 0 ? ref(input_region, 0) : st->in,
             from, to);
         use(&l, st->out, from, to);
+        const pyd_conv_layer *c = st->kind == PYD_STEP_CONV ? st->conv : NULL;
+        if (c != NULL && c->algorithm != PYD_CONV_ALGORITHM_IM2COL) {
+            st->weights = ref(new_region(&l, pyd_wino_packed_floats((int32_t)c->algorithm,
+                                                                    c->in_channels,
+                                                                    c->out_channels,
+                                                                    c->ukernel->nr) *
+                                                 sizeof(float)),
+                              0);
+            use(&l, st->weights, from, to);
+        }
     }
     use(&l, ref(scratch_region, 0), 0, p->step_count - 1);
     p->total = lay_out(&l, p->step_count);
     for (int32_t i = 0; i < p->step_count; i++) {
         p->steps[i].in = resolve(&l, p->steps[i].in);
         p->steps[i].out = resolve(&l, p->steps[i].out);
+        p->steps[i].weights = p->steps[i].weights != 0 ? resolve(&l, p->steps[i].weights) : 0;
     }
     p->scratch = l.regions[scratch_region].offset;
     p->input = input_region >= 0 ? l.regions[input_region].offset : 0;

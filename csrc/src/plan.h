@@ -34,6 +34,8 @@ typedef struct pyd_step {
     int32_t in_height, in_width, in_stride;     /* in_stride: floats (or bytes) a pixel */
     int32_t out_height, out_width, out_channels, out_stride;
     int32_t pad_top, pad_left;          /* PYD_STEP_CONV */
+    uint64_t weights;                   /* a Winograd PYD_STEP_CONV: the workspace offset where
+                                           the pass transforms its layer's weights */
     int32_t activation;                 /* a pyd_activation */
     int64_t macs;                       /* multiply-accumulates */
     int32_t group;                      /* its pyd_band_group in the plan, or -1 */

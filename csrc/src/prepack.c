@@ -1,6 +1,6 @@
 /* prepack.c: the load-time half of the engine (as ncnn and XNNPACK do it): the algorithm and
- * micro-kernel of every layer, chosen once, and its weights transformed and packed once for them,
- * so that inference only reads. */
+ * micro-kernel of every layer, chosen once, and its weights packed once for them (a Winograd
+ * layer's stay untransformed: each pass transforms them into its workspace). */
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -276,10 +276,12 @@ static size_t align_floats(size_t n) {
     return (n + per_line - 1) / per_line * per_line;
 }
 
+/* A Winograd layer keeps its weights compact (kernels.h): transformed at load, they took 4x
+ * (F(4,3)) or 7.1x (F(6,3)) the memory: 13.0 of PyD-Net's 18.3 MB of packed weights with AVX2,
+ * resident for the model's life, where a pass needs only the layers it is running. */
 static size_t packed_conv_floats(const pyd_conv_layer *c) {
     return c->algorithm != PYD_CONV_ALGORITHM_IM2COL
-               ? pyd_wino_packed_floats((int32_t)c->algorithm, c->in_channels, c->out_channels,
-                                        c->ukernel->nr)
+               ? pyd_wino_raw_floats(c->in_channels, c->out_channels, c->ukernel->nr)
                : pyd_conv3x3_packed_floats(c->in_channels, c->out_channels, c->ukernel->nr);
 }
 
@@ -358,8 +360,8 @@ pydnet_status pyd_prepack(pydnet_model *m, const pyd_tensor *list, size_t count,
                 bias[0] *= m->info.output_scale;
             }
             if (c->algorithm != PYD_CONV_ALGORITHM_IM2COL) {
-                pyd_wino_pack((int32_t)c->algorithm, c->in_channels, c->out_channels,
-                              c->ukernel->nr, scratch, next);
+                pyd_wino_pack_raw(c->in_channels, c->out_channels, c->ukernel->nr, scratch,
+                                  next);
             } else {
                 pyd_conv3x3_pack(c->in_channels, c->out_channels, c->ukernel->nr, scratch, bias,
                                  next);

@@ -784,8 +784,9 @@ static void test_hook_and_profile(void) {
 }
 
 /* pydnet_weights_size: im2col packs every weight and bias once (padded to the micro-kernel's
- * width), so at least the parameters' float32 bytes; Winograd F(6,3) keeps 64 transformed values
- * for the 9 of each 3x3 kernel of the stride-1 layers, so more. */
+ * width), so at least the parameters' float32 bytes; Winograd keeps the same 9 values a 3x3
+ * kernel (each pass transforms them into its workspace), so no more than im2col beyond the
+ * alignment of each layer, not the 64 of F(6,3)'s transformed kernels. */
 static void test_weights_size(void) {
     CHECK(pydnet_weights_size(NULL) == 0);
     pydnet_model *im2col = load_arch_conv("pydnet", 4, GEN_LAYOUT_CANONICAL, PYDNET_ISA_AUTO, 1,
@@ -797,7 +798,8 @@ static void test_weights_size(void) {
         const size_t floats = (size_t)info.parameter_count * sizeof(float);
         CHECK(pydnet_weights_size(im2col) >= floats);
         CHECK(pydnet_weights_size(im2col) < 2 * floats);
-        CHECK(pydnet_weights_size(wino) > pydnet_weights_size(im2col));
+        CHECK(pydnet_weights_size(wino) >= floats);
+        CHECK(pydnet_weights_size(wino) <= pydnet_weights_size(im2col) + 64 * 64);
         printf("    packed weights: im2col %.2f MB, winograd6 %.2f MB (%.2f MB of float32)\n",
                pydnet_weights_size(im2col) / 1e6, pydnet_weights_size(wino) / 1e6, floats / 1e6);
     }
