@@ -387,6 +387,92 @@ static void test_conv3x3_winograd(void) {
     free(x);
 }
 
+/* The kernel transform G (alpha x 3) of F(4,3) and F(6,3), as winograd_transforms.inc states it. */
+static const double g4[6][3] = {{1.0 / 4, 0, 0},          {-1.0 / 6, -1.0 / 6, -1.0 / 6},
+                                {-1.0 / 6, 1.0 / 6, -1.0 / 6}, {1.0 / 24, 1.0 / 12, 1.0 / 6},
+                                {1.0 / 24, -1.0 / 12, 1.0 / 6}, {0, 0, 1}};
+static const double g6[8][3] = {{1, 0, 0},
+                                {-2.0 / 9, -2.0 / 9, -2.0 / 9},
+                                {-2.0 / 9, 2.0 / 9, -2.0 / 9},
+                                {1.0 / 90, 1.0 / 45, 2.0 / 45},
+                                {1.0 / 90, -1.0 / 45, 2.0 / 45},
+                                {32.0 / 45, 16.0 / 45, 8.0 / 45},
+                                {32.0 / 45, -16.0 / 45, 8.0 / 45},
+                                {0, 0, 1}};
+
+/* A pass's weight transform (pyd_wino_weights_task on the compact weights of pyd_wino_pack_raw)
+ * of every ISA's transforms against U = G w G^T in double: each value within one float ulp of
+ * it (the transform is in double, rounded once), the lanes past cout and the zero row zero, on
+ * channel counts that end mid-chunk and mid-block, its tasks shared by two threads' scratch. */
+static void test_winograd_weights(void) {
+    const int32_t shapes[][2] = {{1, 1}, {3, 5}, {17, 40}, {33, 96}, {104, 8}};
+    uint64_t state = 21;
+    for (int32_t u = 0; u < pyd_gemm_ukernel_count(); u++) {
+        if (!pyd_isa_supported(pyd_gemm_ukernel_isa(u))) {
+            continue;
+        }
+        const uint32_t nr = (uint32_t)pyd_gemm_ukernel_nr(u);
+        for (int32_t m = 4; m <= 6; m += 2) {
+            const size_t a = (size_t)m + 2;
+            const double(*g)[3] = m == 4 ? g4 : g6;
+            for (size_t i = 0; i < sizeof shapes / sizeof shapes[0]; i++) {
+                const int32_t cin = shapes[i][0], cout = shapes[i][1];
+                const size_t w_n = (size_t)cin * cout * 9;
+                const size_t n = pyd_wino_packed_floats(m, cin, cout, nr);
+                const size_t per_thread = pyd_wino_weights_scratch_floats(m, nr);
+                float *w = xmalloc(w_n * sizeof(float));
+                float *raw = xaligned(pyd_wino_raw_floats(cin, cout, nr) * sizeof(float));
+                float *packed = xaligned(n * sizeof(float));
+                float *scratch = xaligned(2 * per_thread * sizeof(float));
+                fill_uniform(w, w_n, &state);
+                fill_nan(packed, n);
+                pyd_wino_pack_raw(cin, cout, nr, w, raw);
+                pyd_wino_weights_job job = {pyd_select_winograd(pyd_gemm_ukernel_isa(u), m),
+                                            cin, cout, nr, raw, packed, scratch, per_thread};
+                const size_t tasks = pyd_wino_weights_job_init(&job);
+                for (size_t t = 0; t < tasks; t++) {
+                    pyd_wino_weights_task(&job, (uint32_t)(t % 2), t);
+                }
+                const size_t blocks = (cout + nr - 1) / nr, plane = blocks * (size_t)cin * nr;
+                int ok = 1;
+                for (size_t co = 0; co < blocks * nr && ok; co++) {
+                    for (size_t ci = 0; ci < (size_t)cin && ok; ci++) {
+                        const float *k = w + (co * (size_t)cin + ci) * 9;
+                        for (size_t f = 0; f < a * a && ok; f++) {
+                            const size_t fi = f / a, fj = f % a;
+                            double want = 0.0;
+                            for (size_t r = 0; co < (size_t)cout && r < 3; r++) {
+                                for (size_t c = 0; c < 3; c++) {
+                                    want += g[fi][r] * (double)k[r * 3 + c] * g[fj][c];
+                                }
+                            }
+                            const float got =
+                                packed[f * plane + (co / nr) * cin * nr + ci * nr + co % nr];
+                            /* one float ulp at want's binade; the padded lanes exactly 0 */
+                            const double ulp = want != 0 ? ldexp(1.0, ilogb(want) - 23) : 0.0;
+                            ok = CHECK_MSG(fabs((double)got - want) <= ulp,
+                                           "%s F%d weights %dx%d: U[%zu][%zu] of (%zu, %zu) = "
+                                           "%.9g, G w G^T %.9g",
+                                           pyd_gemm_ukernel_name(u), (int)m, cin, cout, fi, fj,
+                                           co, ci, (double)got, want);
+                        }
+                    }
+                }
+                for (size_t c = 0; c < blocks * nr && ok; c++) {
+                    ok = CHECK_MSG(packed[a * a * plane + c] == 0.0f,
+                                   "%s F%d weights %dx%d: zero row lane %zu = %g",
+                                   pyd_gemm_ukernel_name(u), (int)m, cin, cout, c,
+                                   (double)packed[a * a * plane + c]);
+                }
+                free(w);
+                free(raw);
+                free(packed);
+                free(scratch);
+            }
+        }
+    }
+}
+
 static void deconv_case_run(int32_t u, int32_t ih, int32_t iw, int32_t cin, int32_t in_stride,
                             int32_t cout, int32_t out_stride, int32_t act, int32_t threads,
                             uint64_t *state) {
@@ -593,6 +679,7 @@ const test_case kernel_tests[] = {
     {"gemm_ukernels", test_gemm_ukernels},
     {"conv3x3", test_conv3x3},
     {"conv3x3_winograd", test_conv3x3_winograd},
+    {"winograd_weights", test_winograd_weights},
     {"deconv2x2", test_deconv2x2},
     {"resize", test_resize},
     {"sigmoid_head", test_sigmoid_head},
