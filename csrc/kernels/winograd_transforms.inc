@@ -1,7 +1,7 @@
 /*
  * Winograd F(4x4, 3x3) and F(6x6, 3x3) input, output and kernel transforms (Lavin & Gray, CVPR
- * 2016), * written once on a small vector layer that each including file defines for its ISA (VEC, VL
- * lanes, VLOAD, VSTORE, VADD, VSUB, VMULS, VFMAS, VZERO; for the kernel transform, in double,
+ * 2016), written once on a small vector layer that each including file defines for its ISA (VEC,
+ * VL lanes, VLOAD, VSTORE, VADD, VSUB, VMULS, VFMAS, VZERO; for the kernel transform, in double,
  * DVEC, DVL lanes, DLOAD, DSTORE, DLOADF and DSTOREF from and to floats, DADD, DSUB, DMULS) and
  * compiles with its own flags only.
  * Channels are the vector lanes (NHWC): one tile is transformed VL channels at a time, columns

@@ -501,12 +501,10 @@ void pyd_make_plan(const pydnet_model *m, int32_t height, int32_t width, int32_t
         use(&l, st->out, from, to);
         const pyd_conv_layer *c = st->kind == PYD_STEP_CONV ? st->conv : NULL;
         if (c != NULL && c->algorithm != PYD_CONV_ALGORITHM_IM2COL) {
-            st->weights = ref(new_region(&l, pyd_wino_packed_floats((int32_t)c->algorithm,
-                                                                    c->in_channels,
-                                                                    c->out_channels,
-                                                                    c->ukernel->nr) *
-                                                 sizeof(float)),
-                              0);
+            /* in 64 bits, as every region: on a 32-bit target the product could wrap */
+            const uint64_t floats = pyd_wino_packed_floats((int32_t)c->algorithm, c->in_channels,
+                                                           c->out_channels, c->ukernel->nr);
+            st->weights = ref(new_region(&l, floats * sizeof(float)), 0);
             use(&l, st->weights, from, to);
         }
     }

@@ -12,15 +12,17 @@
 /* The algorithm of a layer. Stride-2 layers use im2col.
  * The automatic rule comes from per-layer measurements of the three algorithms on this engine
  * (tools/profile.py with $PYDNET_CONV, 2 threads, AVX-512, 256x512 input): Winograd needs enough
- * tiles to amortise its transforms, and its weights take 4x (F(4,3)) or 7x (F(6,3)) the memory.
- * Maps under 16 pixels a side (at the model's nominal input) keep im2col (at 8 F(4,3) was no
- * faster, and 4x larger); F(4,3) is fastest from 16 to 64 a side (at 16, since the transforms
+ * tiles to amortise its transforms, and its transformed weights take 4x (F(4,3)) or 7x (F(6,3))
+ * the memory (in the workspace, while the layer runs: a pass transforms them). Maps under 16
+ * pixels a side (at the model's nominal input) keep im2col (at 8 F(4,3) was no faster, and 4x
+ * larger); F(4,3) is fastest from 16 to 64 a side (at 16, since the transforms
  * handle partial channel vectors with masked moves, 11% less time for a whole level-3 pass on one
  * thread and 12% on two, in alternating runs), F(6,3) (fewer, larger tiles) by a few percent from
  * 128. With AVX2 (8 lanes) F(6,3) wins from 64 a side: on a Zen 3 EPYC, F(6,3) on the 64x128 maps
  * (conv2b and the level-2 decoder) took 3-5% less time for whole level-1 and level-2 passes
- * on one and on two threads (100 calls of each alternating), for 1.5 MB more packed weights;
- * F(6,3) at 32 and Winograd at 8 a side gained at most 1-3% there, for 1.7 and 4.1 MB more.
+ * on one and on two threads (100 calls of each alternating), for 1.5 MB more transformed
+ * weights (then kept from the load); F(6,3) at 32 and Winograd at 8 a side gained at most 1-3%
+ * there, for 1.7 and 4.1 MB more.
  * Forced Winograd takes F(6,3) from the same side, else F(4,3). */
 static pyd_conv_algorithm choose_algorithm(const pydnet_model *m, const pyd_conv_layer *c) {
     if (c->stride != 1 || m->conv == PYDNET_CONV_IM2COL) {
