@@ -390,9 +390,12 @@ class Model:
 
     def profile(self, x: np.ndarray, level: int = 1, repeats: int = 20) -> dict[str, Any]:
         """Per-layer timing measured by the C library (pydnet_profile) on a prepared input:
-        {"layers": [{name, kernel, shape, macs, median_ms}, ...], "total_ms": median of whole
-        inferences, alternating with the profiled ones}. Layer times run from barrier to
-        barrier, all threads included."""
+        {"layers": [{name, kernel, shape, macs, mean_ms}, ...], "total_ms": the time of whole
+        inferences, alternating with the profiled ones}. The first row, "pass", is the pass
+        outside its layers (checks, plan, between layers); layer times run from barrier to
+        barrier, all threads included. Every time is a mean over the middle half of the rounds
+        (a profiled pass and a whole one each) ranked by their time, so the rows add up to the
+        profiled passes' time."""
         level = _check_level(level, self.info)
         x = self._check_network_input(x)
         if isinstance(repeats, bool) or not isinstance(repeats, int) or not 1 <= repeats <= 100000:
@@ -417,7 +420,7 @@ class Model:
                 "kernel": ffi.string(r.kernel).decode(),
                 "shape": (r.height, r.width, r.channels),
                 "macs": int(r.macs),
-                "median_ms": float(r.median_ms),
+                "mean_ms": float(r.mean_ms),
             }
             for r in rows[0 : min(count[0], max_rows)]
         ]

@@ -241,12 +241,14 @@ def test_size_limits_are_the_librarys(model):
 
 
 def test_profile_rows(model):
-    """The per-layer profile lists every layer in execution order with its output shape and its
-    multiply-accumulates, counted here independently from the architecture."""
+    """The per-layer profile lists the pass outside its layers, then every layer in execution
+    order with its output shape and its multiply-accumulates, counted here independently from
+    the architecture."""
     x = random_input(256, 512)
     result = model.profile(x, level=2, repeats=2)
     names = [r["name"] for r in result["layers"]]
-    assert names == [*model.layers(x, level=2), "resize"]
+    assert names == ["pass", *model.layers(x, level=2), "resize"]
+    assert result["layers"][0]["macs"] == 0 and result["layers"][0]["shape"] == (256, 512, 3)
     enc, dec, up = (16, 32, 64, 96, 128, 192), (96, 64, 32, 8), 8
     expected = {}
     cin = 3
@@ -274,7 +276,7 @@ def test_profile_rows(model):
     fused = {r["name"]: r["kernel"] for r in model.profile(x, level=1, repeats=1)["layers"]}
     for name, kernel in fused.items():
         assert (", band " in kernel) == name.startswith("L1.estimator."), (name, kernel)
-    assert all(r["median_ms"] >= 0 for r in result["layers"]) and result["total_ms"] > 0
+    assert all(r["mean_ms"] >= 0 for r in result["layers"]) and result["total_ms"] > 0
     with pytest.raises(InvalidInputError):
         model.profile(x, level=2, repeats=0)
 

@@ -5,9 +5,13 @@
                             [--conv im2col] [--plan PLAN]
 
 Runs the network `repeats` times and prints one row per layer in execution order: name, kernel
-(algorithm and micro-kernel), output shape, multiply-accumulates, median ms, GFLOP/s and share of
-the total; then the median time of whole inferences, measured separately, against the sum of the
-rows. A layer's time runs from its start to the barrier that ends it, so it includes load imbalance
+(algorithm and micro-kernel), output shape, multiply-accumulates, ms, GFLOP/s and share of the
+rows; the first row, "pass", is the pass outside its layers (checks of the frame, the plan, the
+moments between layers). Each round runs a profiled pass and a whole inference without the
+per-layer clock; every time is a mean over the middle half of the rounds ranked by their time, so
+the rows add up to the profiled passes' time; then the same mean of the whole inferences against
+the sum of the rows. A
+layer's time runs from its start to the barrier that ends it, so it includes load imbalance
 between threads. The layers of a band-fused group (kernel "..., band N": N rows of the group's
 last output a band) run band by band, interleaved; each row sums its layer's share of every band,
 so the group's rows add up to the group's time. $PYDNET_ISA forces an ISA; --conv and --plan are
@@ -53,11 +57,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     layers = result["layers"]
-    total_rows = sum(r["median_ms"] for r in layers)
+    total_rows = sum(r["mean_ms"] for r in layers)
     h, w = args.size
     print(
         f"{args.weights}: level {args.level}, {h}x{w}, {model.threads} threads, isa {model.isa}, "
-        f"median of {args.repeats}"
+        f"mean of the middle half of {args.repeats} rounds"
     )
     print(
         f"{'layer':22s} {'kernel':40s} {'output':>14s} {'MMAC':>8s} {'ms':>8s} "
@@ -65,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     for r in layers:
         oh, ow, oc = r["shape"]
-        ms = r["median_ms"]
+        ms = r["mean_ms"]
         gflops = 2 * r["macs"] / (ms * 1e6) if ms > 0 and r["macs"] else 0.0
         print(
             f"{r['name']:22s} {r['kernel']:40s} {f'{oh}x{ow}x{oc}':>14s} "
@@ -77,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{2 * macs / (total_rows * 1e6):8.1f}"
     )
     print(
-        f"whole network, median of {args.repeats} inferences between the profiled ones: "
+        f"whole network, the same rounds' inferences between the profiled ones: "
         f"{result['total_ms']:.3f} ms "
         f"({2 * macs / (result['total_ms'] * 1e6):.1f} GFLOP/s; rows sum to "
         f"{100 * total_rows / result['total_ms']:.1f}% of it)"

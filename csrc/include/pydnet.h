@@ -161,8 +161,9 @@ typedef struct pydnet_layer_profile {
     char kernel[48];            /* the algorithm and micro-kernel that ran it */
     int32_t height, width, channels;   /* its output */
     int64_t macs;               /* multiply-accumulates */
-    double median_ms;           /* median over the repeats of its time (a band-fused
-                                   layer's summed over the bands of its group) */
+    double mean_ms;             /* its mean time over the middle half of the rounds
+                                   (pydnet_profile; a band-fused layer's summed over the
+                                   bands of its group) */
 } pydnet_layer_profile;
 
 typedef struct pydnet_model pydnet_model;
@@ -317,17 +318,20 @@ PYDNET_API pydnet_status pydnet_infer_frame_in_buffer(const pydnet_model *model,
                                                       int32_t out_height, int32_t out_width,
                                                       pydnet_error *error);
 
-/* Profiles inference at `level`: runs it `repeats` times and returns one row per layer in
- * execution order (at most max_rows; *row_count is the number of layers, which may be larger) with
- * the median time of each, and in *total_median_ms the median time of whole pydnet_infer calls
- * measured without the per-layer clock, alternating with the profiled ones. Timing is done in the
- * library (a monotonic clock read when each layer's threads are all done). Allocates for its
- * bookkeeping; not for the hot path. */
+/* Profiles inference at `level`: runs it `repeats` times with a clock read when each layer's
+ * threads are all done, alternating with as many whole pydnet_infer calls without that clock.
+ * Returns the rows in execution order (at most max_rows; *row_count is the number of rows, which
+ * may be larger): row 0, named "pass", the time of the pass outside its layers (the checks of
+ * the arguments and the frame, the plan, the moments between layers), then one row per layer.
+ * Each row's time, and *total_ms, the whole calls' time, are means over the middle half of the
+ * rounds (a profiled pass and a whole call each) ranked by their time, all rounds when repeats
+ * < 4: the rows add up to the profiled passes' mean, which the total measures without the
+ * per-layer clock. Allocates for its bookkeeping; not for the hot path. */
 PYDNET_API pydnet_status pydnet_profile(const pydnet_model *model, pydnet_workspace *workspace,
                                         const float *image, int32_t height, int32_t width,
                                         int32_t level, int32_t repeats,
                                         pydnet_layer_profile *rows, int32_t max_rows,
-                                        int32_t *row_count, double *total_median_ms,
+                                        int32_t *row_count, double *total_ms,
                                         pydnet_error *error);
 
 /* Bilinear resize of an interleaved image (src_height x src_width x channels floats) to

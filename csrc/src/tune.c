@@ -17,7 +17,7 @@
  * noisy machine a plain minimum flips on noise, and the rule is right more often than not. */
 #define MARGIN 0.97
 #define MAX_ROUNDS 100
-#define MAX_ROWS 128    /* more than the deepest pass's steps */
+#define MAX_ROWS 128    /* more than the deepest pass's rows */
 #define MAX_CHAINS 12   /* an encoder level and a decoder a level */
 
 static const int32_t algorithm_conv[3] = {PYDNET_CONV_IM2COL, PYDNET_CONV_WINOGRAD_F4,
@@ -28,8 +28,8 @@ typedef struct measurement {
     pydnet_model *model[MAX_CANDIDATES];
     pydnet_workspace *workspace[MAX_CANDIDATES];
     pydnet_layer_profile rows[MAX_CANDIDATES][MAX_ROWS];
-    double best[MAX_CANDIDATES][MAX_ROWS];  /* the least of the rounds' medians, ms */
-    double (*times)[MAX_CANDIDATES][MAX_ROWS]; /* [round]: each round's medians, ms */
+    double best[MAX_CANDIDATES][MAX_ROWS];  /* the least of the rounds' times, ms */
+    double (*times)[MAX_CANDIDATES][MAX_ROWS]; /* [round]: each round's times, ms */
     int32_t row_count, rounds;
 } measurement;
 
@@ -77,7 +77,7 @@ static pydnet_status time_rows(measurement *t, const float *image, int32_t heigh
             }
             t->row_count = count;
             for (int32_t l = 0; l < count; l++) {
-                const double ms = t->rows[c][l].median_ms;
+                const double ms = t->rows[c][l].mean_ms;
                 t->best[c][l] = ms < t->best[c][l] ? ms : t->best[c][l];
                 t->times[r][c][l] = ms;
             }

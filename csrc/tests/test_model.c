@@ -768,14 +768,16 @@ static void test_hook_and_profile(void) {
     double total = 0.0;
     CHECK_OK(pydnet_profile(model, ws, image, h, w, 1, 3, rows, 64, &row_count, &total, &error),
              &error);
-    CHECK(row_count > 12 && row_count <= 64);
+    /* The pass outside its layers, then level 1's: the encoder (12), decoders 6..1 (4 each),
+     * upsamplers 6..2, the head and the resize to the frame. */
+    CHECK_MSG(row_count == 1 + 12 + 24 + 5 + 2, "%d rows", (int)row_count);
     CHECK(total > 0.0);
-    int64_t macs = 0;
+    CHECK(strcmp(rows[0].name, "pass") == 0 && rows[0].macs == 0);
+    CHECK(strcmp(rows[1].name, "pyramid.conv1a") == 0 && rows[1].macs > 0);
+    CHECK(strcmp(rows[row_count - 1].name, "resize") == 0);
     for (int32_t r = 0; r < row_count && r < 64; r++) {
-        CHECK(rows[r].median_ms >= 0.0);
-        macs += rows[r].macs;
+        CHECK(rows[r].mean_ms >= 0.0);
     }
-    CHECK(macs > 0);
     pydnet_workspace_free(ws);
     free(rgb);
     free(image);
