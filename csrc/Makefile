@@ -142,7 +142,7 @@ $(HEADER): include/pydnet.h include/pydnet_version.h
 	@mkdir -p $(@D)
 	cp $^ $(@D)/
 
-$(CLI): cli/pydnet.c cli/netpbm.c cli/netpbm.h common/median.h $(STATIC_LIB) include/pydnet.h \
+$(CLI): cli/pydnet.c cli/netpbm.c cli/netpbm.h cli/median.h $(STATIC_LIB) include/pydnet.h \
         $(CONFIG_STAMP)
 	$(CC) $(TOOL_CFLAGS) $(CFLAGS) -o $@ $(filter %.c,$^) $(STATIC_LIB) $(LINK_FLAGS) $(LIBS)
 

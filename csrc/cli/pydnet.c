@@ -22,7 +22,7 @@
 #include <sys/resource.h>
 #include <time.h>
 
-#include "../common/median.h"
+#include "median.h"
 #include "netpbm.h"
 #include "pydnet.h"
 

@@ -155,7 +155,8 @@ typedef struct pydnet_options {
 /* Bytes that always hold a plan string and its NUL (pydnet_measure_plan, pydnet_get_plan). */
 #define PYDNET_PLAN_SIZE 2048
 
-/* One row of pydnet_profile: a layer in execution order. */
+/* One row of pydnet_profile: a layer in execution order, or row 0, the pass outside its layers
+ * (name "pass", kernel "checks, plan, between layers", the network input's shape, no macs). */
 typedef struct pydnet_layer_profile {
     char name[32];              /* as in pydnet_tensor_view */
     char kernel[48];            /* the algorithm and micro-kernel that ran it */
@@ -324,9 +325,9 @@ PYDNET_API pydnet_status pydnet_infer_frame_in_buffer(const pydnet_model *model,
  * may be larger): row 0, named "pass", the time of the pass outside its layers (the checks of
  * the arguments and the frame, the plan, the moments between layers), then one row per layer.
  * Each row's time, and *total_ms, the whole calls' time, are means over the middle half of the
- * rounds (a profiled pass and a whole call each) ranked by their time, all rounds when repeats
- * < 4: the rows add up to the profiled passes' mean, which the total measures without the
- * per-layer clock. Allocates for its bookkeeping; not for the hot path. */
+ * rounds (a profiled pass and a whole call each) ranked by their time: repeats / 4 (rounded
+ * down) left out at each end, so all rounds when repeats < 4. The rows add up to the profiled
+ * passes' mean, which the total measures without the per-layer clock. Allocates for its bookkeeping; not for the hot path. */
 PYDNET_API pydnet_status pydnet_profile(const pydnet_model *model, pydnet_workspace *workspace,
                                         const float *image, int32_t height, int32_t width,
                                         int32_t level, int32_t repeats,

@@ -135,6 +135,9 @@ pydnet_status pydnet_profile(const pydnet_model *model, pydnet_workspace *worksp
             status = pyd_run(model, workspace, &frame, height, width, level, out, height, width,
                              profiled ? &obs : NULL, error);
             const double seconds = now_seconds() - t0;
+            if (status != PYDNET_OK) {
+                break;
+            }
             if (!profiled) {
                 whole[r] = seconds;
                 continue;
@@ -150,7 +153,8 @@ pydnet_status pydnet_profile(const pydnet_model *model, pydnet_workspace *worksp
     }
     if (status == PYDNET_OK) {
         /* Rows and total: their means over the middle half of the rounds ranked by the time of
-         * both passes (all rounds when fewer than 4). Means over the same rounds add up, where
+         * both passes (a quarter, rounded down, left out at each end; so all rounds when fewer
+         * than 4). Means over the same rounds add up, where
          * medians of parts do not add up to the median of the wholes (each part's median leaves
          * out its own slow moments: the rows summed to 95-103% of the total); and the same
          * rounds make the profiled and the whole passes sample the same moments of the host. */

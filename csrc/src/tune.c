@@ -72,7 +72,7 @@ static pydnet_status time_rows(measurement *t, const float *image, int32_t heigh
             }
             if (count > MAX_ROWS || (c > 0 && count != t->row_count)) {
                 return pyd_set_error(error, PYDNET_ERROR_UNSUPPORTED,
-                                     "the passes to compare have %d and %d layers",
+                                     "the passes to compare have %d and %d rows",
                                      (int)t->row_count, (int)count);
             }
             t->row_count = count;

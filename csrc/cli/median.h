@@ -1,5 +1,4 @@
-/* median.h: the median of timing samples, for the library's profiler and the CLI. Header-only,
- * so that the CLI shares it without calling into the library's internals. */
+/* median.h: the median of timing samples, for the CLI's --repeat. */
 #ifndef PYD_MEDIAN_H
 #define PYD_MEDIAN_H
 
