@@ -1,21 +1,21 @@
 #!/usr/bin/env python3
 """Per-layer profile of the engine, timed by the C library itself.
 
-    python tools/profile.py weights.bin [--threads 2] [--level 1] [--size 256x512] [--repeats 30]
+    python tools/profile.py weights.bin [--threads 2] [--level 1] [--size 256x512] [--repeats 60]
                             [--conv im2col] [--plan PLAN]
 
 Runs the network `repeats` times and prints one row per layer in execution order: name, kernel
-(algorithm and micro-kernel), output shape, multiply-accumulates, ms, GFLOP/s and share of the
-rows; the first row, "pass", is the pass outside its layers (checks of the frame, the plan, the
-moments between layers). Each round runs a profiled pass and a whole inference without the
-per-layer clock; every time is a mean over the middle half of the rounds ranked by their time, so
-the rows add up to the profiled passes' time; then the same mean of the whole inferences against
-the sum of the rows. A
-layer's time runs from its start to the barrier that ends it, so it includes load imbalance
-between threads. The layers of a band-fused group (kernel "..., band N": N rows of the group's
-last output a band) run band by band, interleaved; each row sums its layer's share of every band,
-so the group's rows add up to the group's time. $PYDNET_ISA forces an ISA; --conv and --plan are
-load()'s (the algorithm of the stride-1 layers; per-layer algorithms, or "measure").
+(algorithm and micro-kernel), output shape, multiply-accumulates, ms, GFLOP/s and share of the rows;
+the first row, "pass", is the pass outside its layers (checks of the frame, the plan, the moments
+between layers). Each round runs a profiled pass and a whole inference without the per-layer clock;
+every time is a mean over the middle half of the rounds ranked by their time, so the rows add up to
+the profiled passes' time; then the same mean of the whole inferences against the sum of the rows
+(60 rounds by default: on a noisy host the two differed by up to 2.8% with 30, 1.7% with 60). A
+layer's time runs from its start to the barrier that ends it, so it includes load imbalance between
+threads. The layers of a band-fused group (kernel "..., band N": N rows of the group's last output a
+band) run band by band, interleaved; each row sums its layer's share of every band, so the group's
+rows add up to the group's time. $PYDNET_ISA forces an ISA; --conv and --plan are load()'s (the
+algorithm of the stride-1 layers; per-layer algorithms, or "measure").
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--level", type=int, default=1)
     parser.add_argument("--size", type=parse_size, default=(256, 512), help="HxW (256x512)")
-    parser.add_argument("--repeats", type=int, default=30)
+    parser.add_argument("--repeats", type=int, default=60)
     parser.add_argument(
         "--conv", default=None, help="auto, im2col, winograd, winograd4 or winograd6 ($PYDNET_CONV)"
     )
