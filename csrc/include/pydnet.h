@@ -327,7 +327,8 @@ PYDNET_API pydnet_status pydnet_infer_frame_in_buffer(const pydnet_model *model,
  * Each row's time, and *total_ms, the whole calls' time, are means over the middle half of the
  * rounds (a profiled pass and a whole call each) ranked by their time: repeats / 4 (rounded
  * down) left out at each end, so all rounds when repeats < 4. The rows add up to the profiled
- * passes' mean, which the total measures without the per-layer clock. Allocates for its bookkeeping; not for the hot path. */
+ * passes' mean time; the total is that of the same rounds' passes without the per-layer clock.
+ * Allocates for its bookkeeping; not for the hot path. */
 PYDNET_API pydnet_status pydnet_profile(const pydnet_model *model, pydnet_workspace *workspace,
                                         const float *image, int32_t height, int32_t width,
                                         int32_t level, int32_t repeats,

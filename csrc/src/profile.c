@@ -154,10 +154,10 @@ pydnet_status pydnet_profile(const pydnet_model *model, pydnet_workspace *worksp
     if (status == PYDNET_OK) {
         /* Rows and total: their means over the middle half of the rounds ranked by the time of
          * both passes (a quarter, rounded down, left out at each end; so all rounds when fewer
-         * than 4). Means over the same rounds add up, where
-         * medians of parts do not add up to the median of the wholes (each part's median leaves
-         * out its own slow moments: the rows summed to 95-103% of the total); and the same
-         * rounds make the profiled and the whole passes sample the same moments of the host. */
+         * than 4). Means over the same rounds add up, where medians of parts do not add up to
+         * the median of the wholes (each part's median leaves out its own slow moments: the
+         * rows summed to 95-103% of the total); and the same rounds make the profiled and the
+         * whole passes sample the same moments of the host. */
         const int32_t lo = repeats / 4, hi = repeats - repeats / 4;
         qsort(rounds, (size_t)repeats, sizeof *rounds, compare_rounds);
         double total = 0.0;
