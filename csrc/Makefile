@@ -101,6 +101,8 @@ MAKE_WEIGHTS := $(TEST_DIR)/make_weights
 TEST_DATA := $(abspath tests)
 # The test suite refuses pthread_create on demand (tests/test_threadpool.c).
 THREAD_WRAP := -Wl,--wrap=pthread_create
+# ... and shows pydnet_infer_frame_in_buffer a workspace size that overflows (tests/test_errors.c).
+SIZE_WRAP := -Wl,--wrap=pydnet_workspace_size
 NOALLOC_WRAP := -Wl,--wrap=malloc,--wrap=calloc,--wrap=realloc,--wrap=aligned_alloc,--wrap=posix_memalign,--wrap=free
 
 EXAMPLES := $(patsubst examples/%.c,$(BUILD)/examples/%,$(wildcard examples/*.c))
@@ -157,7 +159,7 @@ $(TEST_BIN): tests/test_main.c tests/test_kernels.c tests/test_model.c tests/tes
              tests/test_threadpool.c $(TEST_COMMON) $(TEST_HEADERS) $(STATIC_LIB)
 	@mkdir -p $(@D)
 	$(CC) $(TOOL_CFLAGS) -DPYDNET_TEST_DATA='"$(TEST_DATA)"' $(CFLAGS) -o $@ \
-	  $(filter %.c,$^) $(STATIC_LIB) $(LINK_FLAGS) $(THREAD_WRAP) $(LIBS)
+	  $(filter %.c,$^) $(STATIC_LIB) $(LINK_FLAGS) $(THREAD_WRAP) $(SIZE_WRAP) $(LIBS)
 
 $(NOALLOC_BIN): tests/test_noalloc.c $(TEST_COMMON) $(TEST_HEADERS) $(STATIC_LIB)
 	@mkdir -p $(@D)

@@ -71,6 +71,16 @@ netpbm_status netpbm_read_ppm(const char *path, int32_t max_side, int64_t max_pi
         say(message, message_size, "cannot open the input '%s': %s", path, strerror(errno));
         return NETPBM_BAD_FILE;
     }
+    /* A folder opens but does not read (EISDIR): say so rather than "not a PPM image". */
+    errno = 0;
+    const int first = getc(f);
+    if (first == EOF && ferror(f)) {
+        say(message, message_size, "cannot read the input '%s': %s", path,
+            errno != 0 ? strerror(errno) : "a read failed");
+        fclose(f);
+        return NETPBM_BAD_FILE;
+    }
+    ungetc(first, f);
     const netpbm_status code =
         netpbm_read_ppm_stream(f, path, max_side, max_pixels, image, message, message_size);
     fclose(f);

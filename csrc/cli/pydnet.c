@@ -9,18 +9,22 @@
  * --size), and writes the disparity at the frame's size as PFM or 16-bit PGM, by the output's
  * extension (the files: netpbm.c). See usage() for the output conventions and exit codes.
  */
-#define _POSIX_C_SOURCE 200809L
+#define _XOPEN_SOURCE 700 /* POSIX 2008 and realpath, mkstemp, fchmod */
 
 #include <ctype.h>
 #include <errno.h>
+#include <fcntl.h>
 #include <getopt.h>
+#include <signal.h>
 #include <stdarg.h>
 #include <stdint.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 #include <sys/resource.h>
+#include <sys/stat.h>
 #include <time.h>
+#include <unistd.h>
 
 #include "median.h"
 #include "netpbm.h"
@@ -303,22 +307,91 @@ static int output_kind(const char *path, int *kind) {
     return 0;
 }
 
-static int write_output(const char *path, int kind, const float *d, int32_t h, int32_t w,
-                        float scale) {
-    FILE *f = fopen(path, "wb");
-    if (f == NULL) {
-        return fail(EXIT_FAILED, "cannot create the output '%s': %s", path, strerror(errno));
-    }
+/* Writes the disparity to `f`; 0, or the errno of the failure (EIO when none was set). */
+static int write_disparity(FILE *f, int kind, const float *d, int32_t h, int32_t w, float scale) {
+    errno = 0;
     int status = kind == OUTPUT_PFM ? netpbm_write_pfm(f, d, h, w)
                                      : netpbm_write_pgm16(f, d, h, w, scale);
-    if (fclose(f) != 0) {
+    if (status == 0 && fflush(f) != 0) {
         status = -1;
     }
-    if (status != 0) {
-        remove(path);
-        return fail(EXIT_FAILED, "cannot write the output '%s'", path);
+    return status == 0 ? 0 : errno != 0 ? errno : EIO;
+}
+
+/* A failure (a full disk, a file size limit, a kill) must neither leave a partial output nor
+ * destroy what the path held: a regular file, or nothing, at the path is replaced by a rename()
+ * from a temporary file beside it, written and synced first. A FIFO or a device is written in
+ * place, as there is nothing to replace there and a rename would put a file in its stead. */
+static int write_output(const char *path, int kind, const float *d, int32_t h, int32_t w,
+                        float scale) {
+    struct stat st;
+    const int exists = stat(path, &st) == 0;
+    if (exists && S_ISDIR(st.st_mode)) {
+        return fail(EXIT_FAILED, "cannot create the output '%s': it is a folder", path);
     }
-    return EXIT_OK;
+    if (exists && !S_ISREG(st.st_mode)) {
+        FILE *f = fopen(path, "wb");
+        if (f == NULL) {
+            return fail(EXIT_FAILED, "cannot open the output '%s': %s", path, strerror(errno));
+        }
+        int err = write_disparity(f, kind, d, h, w, scale);
+        if (fclose(f) != 0 && err == 0) {
+            err = errno != 0 ? errno : EIO;
+        }
+        return err == 0 ? EXIT_OK
+                        : fail(EXIT_FAILED, "cannot write the output '%s': %s", path,
+                               strerror(err));
+    }
+    /* A file the user may not write stays as it is, as it would if written in place. */
+    if (exists && access(path, W_OK) != 0) {
+        return fail(EXIT_FAILED, "cannot write the output '%s': %s", path, strerror(errno));
+    }
+    /* A symbolic link's target is what gets replaced, as writing through the link would. */
+    char *resolved = exists ? realpath(path, NULL) : NULL;
+    const char *target = resolved != NULL ? resolved : path;
+    const size_t n = strlen(target);
+    char *temporary = malloc(n + sizeof ".XXXXXX");
+    if (temporary == NULL) {
+        free(resolved);
+        return fail(EXIT_FAILED, "out of memory");
+    }
+    memcpy(temporary, target, n);
+    memcpy(temporary + n, ".XXXXXX", sizeof ".XXXXXX");
+    const int fd = mkstemp(temporary);
+    if (fd < 0) {
+        const int err = errno;
+        free(temporary);
+        free(resolved);
+        return fail(EXIT_FAILED, "cannot create the output '%s': %s", path, strerror(err));
+    }
+    /* mkstemp makes the file private (0600): give it the mode of the file it replaces, or what
+     * a new file would get under the umask. */
+    const mode_t mask = umask(0);
+    umask(mask);
+    int err = fchmod(fd, exists ? st.st_mode & 07777 : 0666 & ~mask) != 0 ? errno : 0;
+    FILE *f = err == 0 ? fdopen(fd, "wb") : NULL;
+    if (f == NULL) {
+        err = err != 0 ? err : errno;
+        close(fd);
+    } else {
+        err = write_disparity(f, kind, d, h, w, scale);
+        if (err == 0 && fsync(fileno(f)) != 0) {
+            err = errno;
+        }
+        if (fclose(f) != 0 && err == 0) {
+            err = errno != 0 ? errno : EIO;
+        }
+    }
+    if (err == 0 && rename(temporary, target) != 0) {
+        err = errno;
+    }
+    if (err != 0) {
+        unlink(temporary);
+    }
+    free(temporary);
+    free(resolved);
+    return err == 0 ? EXIT_OK
+                    : fail(EXIT_FAILED, "cannot write the output '%s': %s", path, strerror(err));
 }
 
 /* ---------------------------------------------------------------- main */
@@ -329,38 +402,49 @@ static double now_ms(void) {
     return 1e3 * (double)ts.tv_sec + 1e-6 * (double)ts.tv_nsec;
 }
 
-/* --plan measure: the weights file read whole, then pydnet_measure_plan into plan. */
+/* --plan measure: the weights file read whole, then pydnet_measure_plan into plan. Opened and
+ * checked as pydnet_load_from_file does: non-blocking, so that a FIFO is refused instead of
+ * waited on, and only a regular file of at most 1 GiB (a device like /dev/zero reads forever). */
 static int measure_plan(const char *path, const pydnet_options *popts, int32_t net_height,
                         int32_t net_width, char plan[PYDNET_PLAN_SIZE]) {
-    FILE *f = fopen(path, "rb");
-    if (f == NULL) {
-        return fail(EXIT_FAILED, "cannot open the weights '%s'", path);
+    const int fd = open(path, O_RDONLY | O_NONBLOCK | O_CLOEXEC);
+    if (fd < 0) {
+        return fail(EXIT_FAILED, "cannot open the weights '%s': %s", path, strerror(errno));
     }
-    size_t size = 0, capacity = 0;
-    unsigned char *data = NULL;
-    for (;;) {
-        if (size == capacity) {
-            capacity = capacity ? 2 * capacity : (size_t)1 << 20;
-            unsigned char *grown = capacity <= ((size_t)1 << 30) ? realloc(data, capacity) : NULL;
-            if (grown == NULL) {
-                free(data);
-                fclose(f);
-                return fail(EXIT_FAILED, "the weights '%s' are too large (over 1 GiB) or memory "
-                                         "ran out", path);
-            }
-            data = grown;
-        }
-        const size_t got = fread(data + size, 1, capacity - size, f);
-        size += got;
-        if (got == 0) {
-            break;
+    struct stat st;
+    if (fstat(fd, &st) != 0 || !S_ISREG(st.st_mode)) {
+        close(fd);
+        return fail(EXIT_FAILED, "cannot read the weights '%s': not a regular file (a device, "
+                                 "FIFO or folder); pass a weights.bin file", path);
+    }
+    if (st.st_size > ((off_t)1 << 30)) {
+        close(fd);
+        return fail(EXIT_FAILED, "cannot read the weights '%s': larger than 1 GiB, the most a "
+                                 "weights file holds", path);
+    }
+    const size_t size = (size_t)st.st_size;
+    unsigned char *data = malloc(size > 0 ? size : 1);
+    if (data == NULL) {
+        close(fd);
+        return fail(EXIT_FAILED, "out of memory reading the weights '%s'", path);
+    }
+    size_t got = 0;
+    int err = 0;
+    while (got < size && err == 0) {
+        const ssize_t r = read(fd, data + got, size - got);
+        if (r > 0) {
+            got += (size_t)r;
+        } else if (r == 0) {
+            break; /* the file shrank since fstat */
+        } else if (errno != EINTR) {
+            err = errno;
         }
     }
-    const int read_error = ferror(f);
-    fclose(f);
-    if (read_error) {
+    close(fd);
+    if (got != size) {
         free(data);
-        return fail(EXIT_FAILED, "cannot read the weights '%s'", path);
+        return fail(EXIT_FAILED, "cannot read the weights '%s': %s", path,
+                    err != 0 ? strerror(err) : "it shrank while being read");
     }
     pydnet_error error;
     const pydnet_status status = pydnet_measure_plan(data, size, popts, net_height, net_width, 5,
@@ -376,12 +460,29 @@ static int measure_plan(const char *path, const pydnet_options *popts, int32_t n
     return EXIT_OK;
 }
 
+/* The exit status once stdout is flushed: a plan, the help or the statistics that could not be
+ * written (a full disk, a closed pipe) are a failure too. */
+static int finish(int code) {
+    errno = 0;
+    if (fflush(stdout) != 0 || ferror(stdout)) {
+        fail(EXIT_FAILED, "cannot write to standard output: %s",
+             errno != 0 ? strerror(errno) : "a write failed");
+        return code != EXIT_OK ? code : EXIT_FAILED;
+    }
+    return code;
+}
+
 int main(int argc, char **argv) {
+#ifdef SIGXFSZ
+    /* Past a file size limit (ulimit -f) a write then fails with EFBIG, which write_output
+     * reports and cleans up after, instead of the signal killing the program mid-write. */
+    signal(SIGXFSZ, SIG_IGN);
+#endif
     options o;
     int done = 0;
     int code = parse_args(argc, argv, &o, &done);
     if (code != 0 || done) {
-        return code;
+        return finish(code);
     }
     int kind = OUTPUT_PFM;
     if (output_kind(o.output, &kind) != 0) {
@@ -523,5 +624,5 @@ done:
     pydnet_workspace_free(workspace);
     pydnet_free(model);
     free(img.rgb);
-    return code;
+    return finish(code);
 }

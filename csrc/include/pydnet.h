@@ -303,7 +303,8 @@ PYDNET_API pydnet_status pydnet_infer_frame(const pydnet_model *model, pydnet_wo
 /* Bytes of memory pydnet_infer_frame_in_buffer needs at `level` for a network input of
  * net_height x net_width (0, 0: nominal), whatever the frame's size and format (the maps, the
  * threads' scratch and the transformed weights of the Winograd layers running at once); 0 for
- * invalid arguments. */
+ * invalid arguments, and for a size whose workspace a size_t cannot count (a very large network
+ * on a 32-bit target; pydnet_infer_frame_in_buffer then fails with PYDNET_ERROR_OUT_OF_MEMORY). */
 PYDNET_API size_t pydnet_workspace_size(const pydnet_model *model, int32_t level,
                                         int32_t net_height, int32_t net_width);
 

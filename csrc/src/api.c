@@ -7,6 +7,7 @@
 #else
 #define _POSIX_C_SOURCE 200809L /* open, fstat, fdopen under -std=c11 */
 #endif
+#include <errno.h>
 #include <fcntl.h>
 #include <stdint.h>
 #include <stdio.h>
@@ -20,6 +21,24 @@
 #include "prepack.h"
 
 #define MAX_FILE_SIZE ((long)1 << 30)
+
+/* What a failed open or read of the weights file means, for its message: strerror is not
+ * thread-safe everywhere, and these are the causes a user can act on. */
+static const char *errno_text(int e) {
+    switch (e) {
+    case ENOENT: return "no such file or folder";
+    case EACCES:
+    case EPERM: return "permission denied";
+    case ENOTDIR: return "a part of the path is not a folder";
+    case ENAMETOOLONG: return "the path is too long";
+    case ELOOP: return "too many levels of symbolic links";
+    case EMFILE:
+    case ENFILE: return "too many open files";
+    case ENOMEM: return "out of memory";
+    case EIO: return "an input/output error";
+    default: return "the system refused it";
+    }
+}
 
 const char *pydnet_status_string(pydnet_status status) {
     switch (status) {
@@ -207,7 +226,9 @@ pydnet_status pydnet_load_from_file(const char *path, const pydnet_options *opti
      * writer; close-on-exec, so that a child the host execs does not inherit it. */
     const int fd = open(path, O_RDONLY | O_NONBLOCK | O_CLOEXEC);
     if (fd < 0) {
-        return pyd_set_error(error, PYDNET_ERROR_IO, "cannot open '%s'", path);
+        const int e = errno;
+        return pyd_set_error(error, PYDNET_ERROR_IO, "cannot open '%s': %s (errno %d)", path,
+                             errno_text(e), e);
     }
     /* A device (/dev/zero reads as empty or endless), a FIFO or a folder is no weights file. */
     struct stat st;
@@ -237,12 +258,18 @@ pydnet_status pydnet_load_from_file(const char *path, const pydnet_options *opti
         return pyd_set_error(error, PYDNET_ERROR_OUT_OF_MEMORY,
                              "out of memory reading %ld bytes", size);
     }
+    errno = 0;
     const size_t got = fread(buffer, 1, (size_t)size, f);
-    const int failed = ferror(f);
+    const int failed = ferror(f), e = errno;
     fclose(f);
     if (failed || got != (size_t)size) {
         free_file_buffer(buffer, mapped);
-        return pyd_set_error(error, PYDNET_ERROR_IO, "cannot read '%s'", path);
+        if (failed) {
+            return pyd_set_error(error, PYDNET_ERROR_IO, "cannot read '%s': %s (errno %d)", path,
+                                 errno_text(e), e);
+        }
+        return pyd_set_error(error, PYDNET_ERROR_IO, "cannot read '%s': it shrank while being read",
+                             path);
     }
     const pydnet_status status =
         load(buffer, (size_t)size, options, release_tensor, model, error);

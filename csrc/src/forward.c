@@ -445,7 +445,17 @@ pydnet_status pydnet_infer_frame_in_buffer(const pydnet_model *model, void *buff
     const size_t needed = pydnet_workspace_size(model, level, net_height, net_width);
     if (needed == 0) {
         pydnet_status status = pyd_check_level(model, level, error);
-        return status != PYDNET_OK ? status : pyd_network_size(model, &net_height, &net_width, error);
+        if (status == PYDNET_OK) {
+            status = pyd_network_size(model, &net_height, &net_width, error);
+        }
+        /* Valid arguments whose workspace exceeds the address space (a 32-bit target and a very
+         * large network size): no buffer can hold it. */
+        return status != PYDNET_OK
+                   ? status
+                   : pyd_set_error(error, PYDNET_ERROR_OUT_OF_MEMORY,
+                                   "a workspace for a %dx%d network at level %d does not fit "
+                                   "this target's address space; use a smaller network size",
+                                   (int)net_height, (int)net_width, (int)level);
     }
     if (buffer_size < needed) {
         return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,

@@ -152,5 +152,48 @@ head -c 1000 "$w" > "$dir/cut.bin"
 expect 1 "TRUNCATED" "truncated weights" -- -w "$dir/cut.bin" -i "$i" -o "$dir/x.pfm"
 expect 1 "cannot create" "unwritable output" -- -w "$w" -i "$i" -o "$dir/no/such/dir/x.pfm"
 
+# Failures while writing: nothing partial left, nothing that was there destroyed.
+mkdir -p "$dir/out_dir.pfm"
+expect 1 "folder" "output path is a folder" -- -w "$w" -i "$i" -o "$dir/out_dir.pfm"
+expect 2 "cannot read the input" "input is a folder" -- -w "$w" -i "$dir" -o "$dir/x.pfm"
+ln -sf /dev/full "$dir/full.pfm"
+expect 1 "cannot write the output" "output on a full device" -- -w "$w" -i "$i" -o "$dir/full.pfm"
+if [ -L "$dir/full.pfm" ]; then ok "a device at the output path is left in place"; else
+    ko "the device link at the output path is gone"; fi
+$RUN "$pydnet" -w "$w" -i "$i" -o "$dir/keep.pfm" -q && cp "$dir/keep.pfm" "$dir/keep.orig"
+if [ -z "$RUN" ]; then # (ulimit -f under an emulator limits the emulator's own files too)
+    (ulimit -f 1; "$pydnet" -w "$w" -i "$i" -o "$dir/keep.pfm" -q) 2> "$dir/err.txt"
+    got=$?
+    if [ "$got" -eq 1 ] && grep -q "cannot write the output" "$dir/err.txt" &&
+       cmp -s "$dir/keep.pfm" "$dir/keep.orig" && [ -z "$(ls "$dir" | grep 'keep.pfm.')" ]; then
+        ok "a write past the file size limit keeps the old output and leaves no partial file"
+    else
+        ko "write past the file size limit: exit $got, $(head -c 300 "$dir/err.txt"), $(ls "$dir" | grep keep)"
+    fi
+fi
+ln -sf keep.orig "$dir/link.pfm"
+expect 0 "" "output through a symbolic link" -- -w "$w" -i "$dir/comment.ppm" -o "$dir/link.pfm" -q
+if [ -L "$dir/link.pfm" ] && cmp -s "$dir/keep.orig" "$dir/c.pfm"; then
+    ok "the link's target is replaced, the link kept"
+else
+    ko "output through a link: $(ls -l "$dir/link.pfm")"
+fi
+$RUN "$pydnet" --version > /dev/full 2> "$dir/err.txt"
+got=$?
+if [ "$got" -eq 1 ] && grep -q "standard output" "$dir/err.txt"; then
+    ok "a failed write to stdout is a failure"
+else
+    ko "stdout on a full device: exit $got, $(head -c 300 "$dir/err.txt")"
+fi
+rm -f "$dir/w.fifo" && mkfifo "$dir/w.fifo"
+limit=$(command -v timeout > /dev/null && echo "timeout 60")
+$limit $RUN "$pydnet" -w "$dir/w.fifo" -i "$i" -o "$dir/x.pfm" --plan measure 2> "$dir/err.txt"
+got=$?
+if [ "$got" -eq 1 ] && grep -q "regular file" "$dir/err.txt"; then
+    ok "--plan measure refuses a FIFO for weights at once"
+else
+    ko "--plan measure with a FIFO for weights: exit $got (124: it hung), $(head -c 300 "$dir/err.txt")"
+fi
+
 echo "cli_test: $passed passed, $failed failed"
 [ "$failed" -eq 0 ]

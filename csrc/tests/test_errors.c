@@ -5,6 +5,7 @@
  * every function gives PYDNET_ERROR_INVALID_ARGUMENT (or UNSUPPORTED) with a message, leaves
  * output handles NULL, and works with a NULL error too. */
 #include <math.h>
+#include <stdatomic.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -20,6 +21,22 @@ typedef struct sample {
     uint8_t *data;
     size_t size;
 } sample;
+
+/* The test build wraps pydnet_workspace_size (the Makefile's -Wl,--wrap), so that the library's
+ * own calls can be shown what a 32-bit target computes for a huge network: 0 for valid
+ * arguments, as the workspace's size does not fit a size_t. */
+size_t __real_pydnet_workspace_size(const pydnet_model *model, int32_t level, int32_t net_height,
+                                    int32_t net_width);
+size_t __wrap_pydnet_workspace_size(const pydnet_model *model, int32_t level, int32_t net_height,
+                                    int32_t net_width);
+static _Atomic int workspace_overflows;
+
+size_t __wrap_pydnet_workspace_size(const pydnet_model *model, int32_t level, int32_t net_height,
+                                    int32_t net_width) {
+    return atomic_load(&workspace_overflows)
+               ? 0
+               : __real_pydnet_workspace_size(model, level, net_height, net_width);
+}
 
 static sample make_sample(const char *arch) {
     gen_arch a;
@@ -370,6 +387,7 @@ static void test_io_errors(void) {
     pydnet_error error;
     CHECK_STATUS(pydnet_load_from_file("/nonexistent/weights.bin", NULL, &model, &error), &error,
                  PYDNET_ERROR_IO, "cannot open");
+    CHECK(strstr(error.message, "no such file") != NULL); /* the cause, not only the failure */
     CHECK(model == NULL);
     CHECK_STATUS(pydnet_load_from_file(test_data_dir(), NULL, &model, &error), &error,
                  PYDNET_ERROR_IO, "not a regular file");
@@ -836,6 +854,14 @@ static void test_frame_arguments(void) {
     /* A buffer sized for this model may be too small for a wider one: the size is per model. */
     CHECK_OK(pydnet_infer_frame_in_buffer(model, buffer, need, &good, 0, 0, 1, out, h, w, &error),
              &error);
+    /* Valid arguments whose workspace a size_t cannot count: an error, not PYDNET_OK without a
+     * pass (the disparity untouched). */
+    atomic_store(&workspace_overflows, 1);
+    out[0] = -1.0f;
+    CHECK_STATUS(pydnet_infer_frame_in_buffer(model, buffer, need, &good, 0, 0, 1, out, h, w,
+                                              &error),
+                 &error, PYDNET_ERROR_OUT_OF_MEMORY, "address space");
+    atomic_store(&workspace_overflows, 0);
 
     free(buffer);
     pydnet_workspace_free(ws);
