@@ -24,6 +24,7 @@ from typing import Any, Callable
 import numpy as np
 
 from .errors import InvalidInputError, MissingDependencyError, PyDNetError
+from .files import file_identity
 from .media import (
     IMAGE_EXTENSIONS,
     VIDEO_EXTENSIONS,
@@ -96,26 +97,36 @@ def output_format(path: str) -> str | None:
     return {".png": "png", ".npy": "npy", ".pfm": "pfm", ".mp4": "mp4"}.get(ext)
 
 
+def named_format(output: str, named: str, fmt: str | None) -> str:
+    """The format of an output file whose extension names one (``named``, see output_format):
+    --format ``fmt`` if it agrees (png16 is a .png too) or is None, else InvalidInputError."""
+    if fmt not in (None, named) and not (fmt == "png16" and named == "png"):
+        raise InvalidInputError(f"-o {output} is a .{named} file but --format is {fmt}")
+    return fmt or named
+
+
 def expand(inputs: Sequence[str], output: str, fmt: str | None = None) -> list[Job]:
     """The jobs for INPUT... -o OUTPUT: each input is an image, a video, a folder (searched
     recursively for image and video extensions; hidden names skipped) or a glob (``**``
     matches folders recursively). Outputs mirror each input's tree under OUTPUT (a folder),
     with the format's extension; a single image or video with an OUTPUT that ends in a format's
-    extension is written there. fmt: None for png (images) and mp4 (videos)."""
+    extension is written there. fmt: None for png (images) and mp4 (videos). An output that
+    would replace one of the inputs is refused (InvalidInputError), before anything is written."""
     if not inputs:
         raise InvalidInputError("give at least one INPUT (an image, a video, a folder or a glob)")
     named = output_format(output)
     if len(inputs) == 1 and os.path.isfile(inputs[0]) and named and not os.path.isdir(output):
         source = inputs[0]
         kind = "video" if is_video(source) else "image"
-        if fmt not in (None, named) and not (fmt == "png16" and named == "png"):
-            raise InvalidInputError(f"-o {output} is a .{named} file but --format is {fmt}")
+        job_fmt = named_format(output, named, fmt)
         if kind == "video" and named != "mp4":
             raise InvalidInputError(
                 f"{source!r} is a video: write it to an .mp4, or its frames to a folder "
-                f"(-o FOLDER --format {fmt or named})"
+                f"(-o FOLDER --format {job_fmt})"
             )
-        return [_job(source, kind, output, fmt or named, make_folders=False)]
+        jobs = [_job(source, kind, output, job_fmt, make_folders=False)]
+        _refuse_overwriting_inputs(jobs)
+        return jobs
     found: list[tuple[str, str]] = []  # (input file, its path relative to its root)
     for text in inputs:
         if os.path.isdir(text):
@@ -157,7 +168,45 @@ def expand(inputs: Sequence[str], output: str, fmt: str | None = None) -> list[J
             )
         writers[target] = source
         jobs.append(_job(source, kind, target, job_fmt, make_folders=True))
+    _refuse_overwriting_inputs(jobs)
     return jobs
+
+
+def _refuse_overwriting_inputs(jobs: Sequence[Job]) -> None:
+    """InvalidInputError if an output of one job is the input of one (``photos/ -o photos/``
+    names each .png input as its own output): the same file once links are resolved, or by
+    another name (a hard link, a bind mount), as os.path.samefile tells. An output that does
+    not exist replaces nothing; by a set of inputs, not by pairs, for big runs."""
+    inputs: dict[tuple[int, int], str] = {}
+    for job in jobs:
+        identity = file_identity(job.source)
+        if identity is not None:
+            inputs.setdefault(identity, job.source)
+    for job in jobs:
+        targets = [job.output]
+        if job.per_frame and os.path.isdir(job.output):
+            targets = _frame_files(job)
+        for target in targets:
+            identity = file_identity(target)
+            if identity is not None and identity in inputs:
+                raise InvalidInputError(
+                    f"the output {target} would replace the input {inputs[identity]} (the same "
+                    "file); nothing was written: write to another folder or file name with -o"
+                )
+
+
+def _frame_files(job: Job) -> list[str]:
+    """The files in a per-frame job's folder that its frames would replace (000000.EXT on)."""
+    frame = re.compile(r"(\d{6,})" + re.escape(EXTENSIONS[job.fmt]))
+    try:
+        names = os.listdir(job.output)
+    except OSError:
+        return []  # writing there fails, and is reported, later
+    return [
+        job.frame_output(int(m[1]))
+        for name in names
+        if (m := frame.fullmatch(name)) and f"{int(m[1]):06d}" == m[1]
+    ]
 
 
 def _job(source: str, kind: str, output: str, fmt: str, *, make_folders: bool) -> Job:
@@ -242,8 +291,10 @@ def _range_from_first_frames(job: Job, options: Options) -> bool:
 
 
 def decode(job: Job, options: Options) -> Iterator[_Event]:
-    """The events of one job, decoding its frames; never raises for a bad input."""
-    if options.skip_existing and not job.per_frame and os.path.exists(job.output):
+    """The events of one job, decoding its frames; never raises for a bad input. An output
+    that --skip-existing keeps is a regular file: a folder (or a FIFO) at its name is no output,
+    and writing there fails as it does without the flag."""
+    if options.skip_existing and not job.per_frame and os.path.isfile(job.output):
         yield _Event(job, "skipped")
         return
     try:
@@ -260,7 +311,7 @@ def decode(job: Job, options: Options) -> Iterator[_Event]:
                         job.per_frame
                         and options.skip_existing
                         and index >= needed
-                        and os.path.exists(job.frame_output(index))
+                        and os.path.isfile(job.frame_output(index))
                     ):
                         yield _Event(job, "kept", index)
                     else:
@@ -321,7 +372,7 @@ class _Sink:
             self.written += 1
             return
         path = self.job.frame_output(index) if self.job.per_frame else self.job.output
-        if self.options.skip_existing and os.path.exists(path):
+        if self.options.skip_existing and os.path.isfile(path):
             return  # inferred only for the colour range
         data = encode(
             disparity,
@@ -562,7 +613,7 @@ def _live_events(jobs: Sequence[Job], options: Options, dead: set[Job]) -> Itera
 def frames_to_do(job: Job, options: Options) -> int:
     """The frames of a job to count in a progress bar's total, for its ETA: a video's as its
     container announces them; none for an output that --skip-existing will keep."""
-    if options.skip_existing and not job.per_frame and os.path.exists(job.output):
+    if options.skip_existing and not job.per_frame and os.path.isfile(job.output):
         return 0
     return _frame_count(job, options)
 

@@ -18,7 +18,15 @@ from typing import Any
 
 import numpy as np
 
-from . import PyDNetError, UntrainedModelWarning, load, load_bundled, load_pretrained
+from . import (
+    InvalidInputError,
+    PyDNetError,
+    UntrainedModelWarning,
+    load,
+    load_bundled,
+    load_pretrained,
+)
+from .files import overwritten_source
 from .inputs import load_image, parse_size
 from .outputs import FORMATS, OutputError
 
@@ -228,14 +236,25 @@ def _print_timing(model: Any, img: np.ndarray, size: Any) -> None:
         print(f"{level:5d}  {statistics.median(times) * 1e3:9.1f}")
 
 
-def _run_sample(model: Any, args: argparse.Namespace, options: Any) -> int:
-    from .batch import output_format
+def _sample_format(output: str, fmt: str | None) -> str:
+    """The format --sample writes to ``output``: as for one image input, the extension and
+    --format must agree; InvalidInputError otherwise, before the model loads."""
+    from .batch import named_format, output_format
+
+    named = output_format(output)
+    if named is not None:
+        fmt = named_format(output, named, fmt)
+    if fmt is None:
+        raise InvalidInputError(f"-o {output}: name a .png, .npy or .pfm file (or give --format)")
+    if fmt == "mp4":
+        raise InvalidInputError("--sample is a photograph: mp4 is for videos (use png)")
+    return fmt
+
+
+def _run_sample(model: Any, args: argparse.Namespace, options: Any, fmt: str) -> int:
     from .outputs import encode, write_file
 
     img = load_image(None)[0]
-    fmt = args.format or output_format(args.output)
-    if fmt is None:
-        raise PyDNetError(f"-o {args.output}: name a .png, .npy or .pfm file")
     start = time.perf_counter()
     disparity = model.infer(img, options.level, size=options.size)
     elapsed = time.perf_counter() - start
@@ -272,17 +291,26 @@ def _run(args: argparse.Namespace) -> int:
         skip_existing=args.skip_existing,
         max_frames=args.max_frames,
     )
+    # Every argument is checked before the model loads (seconds, or a download).
     jobs = None
     if args.inputs:
-        jobs = batch.expand(args.inputs, args.output, args.format)  # before the model loads
+        jobs = batch.expand(args.inputs, args.output, args.format)
+    sample_format = _sample_format(args.output, args.format) if args.sample else None
+    if isinstance(args.camera, str) and args.output is not None:
+        played = overwritten_source(args.output, [args.camera])  # a video file played live
+        if played is not None:
+            raise InvalidInputError(
+                f"the output {args.output} would replace the input {played} (the same file); "
+                "nothing was written: write to another folder or file name with -o"
+            )
     if args.ray is not None:
         from .distributed import require_ray
 
         require_ray()  # before the model loads, too
     model = load_model(args)
     batch.check_model(model, options)
-    if args.sample:
-        return _run_sample(model, args, options)
+    if sample_format is not None:
+        return _run_sample(model, args, options, sample_format)
     if args.camera is not None:
         summary = batch.run_camera(
             model,

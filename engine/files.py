@@ -1,5 +1,6 @@
 """Writing output files: the one atomic writer of the package (weights.bin, .onnx, depth maps),
-and the package's cache folder (released models, measured plans).
+the check that an output is not one of its inputs, and the package's cache folder (released
+models, measured plans).
 
 An output replaces a regular file, or appears at a new path; it never replaces what is not a
 regular file (a device such as /dev/null, a FIFO, a socket, a folder). A symbolic link at the
@@ -13,6 +14,7 @@ import os
 import secrets
 import stat
 import sys
+from collections.abc import Iterable
 from pathlib import Path
 
 # What a path can hold besides a regular file, a folder or a link, in words.
@@ -113,6 +115,57 @@ def write_atomically(path: str | os.PathLike[str], data: bytes) -> None:
         except FileNotFoundError:
             pass
         raise
+
+
+def file_identity(path: str | os.PathLike[str]) -> tuple[int, int] | None:
+    """The (device, inode) of the file at ``path``, links followed, or None if there is none.
+    Equal identities are one file under two names (a link, a hard link, a bind mount)."""
+    try:
+        st = os.stat(path)
+    except (OSError, ValueError):  # ValueError: a NUL in the path, which names no file
+        return None
+    return st.st_dev, st.st_ino
+
+
+def overwritten_source(
+    output: str | os.PathLike[str], sources: Iterable[str | os.PathLike[str]]
+) -> str | None:
+    """The first of ``sources`` that writing ``output`` would replace, else None: the same path
+    once symbolic links are resolved, or the same file by another name (a hard link, a bind
+    mount, a case-insensitive spelling), as os.path.samefile tells. For a writer to refuse before
+    it writes."""
+    real = _real_path(output)
+    identity = file_identity(output)
+    for source in sources:
+        if (real is not None and _real_path(source) == real) or (
+            identity is not None and file_identity(source) == identity
+        ):
+            return os.fsdecode(source)
+    return None
+
+
+def _real_path(path: str | os.PathLike[str]) -> str | None:
+    """os.path.realpath of path as a str, or None for a path with a NUL (which names no file)."""
+    try:
+        return os.path.realpath(os.fsdecode(path))
+    except ValueError:
+        return None
+
+
+def refuse_overwriting(
+    output: str | os.PathLike[str], sources: Iterable[str | os.PathLike[str]]
+) -> None:
+    """OutputError if writing ``output`` would replace one of ``sources`` (see
+    overwritten_source): what a converter or exporter calls before it writes."""
+    source = overwritten_source(output, sources)
+    if source is None:
+        return
+    from .outputs import OutputError  # here, as outputs imports this module
+
+    raise OutputError(
+        f"the output {os.fspath(output)} is the input {source} (the same file): writing it "
+        "would destroy the input; nothing was written: give another output file"
+    )
 
 
 CACHE_VARIABLE = "PYDNET_CACHE"

@@ -16,9 +16,9 @@ import numpy as np
 
 from ._pydnet import ffi, lib
 from .constants import CONVS, ISAS, MAX_FRAME_SIDE, MAX_INPUT_SIDE
-from .errors import InvalidInputError, UntrainedModelWarning, WeightsIOError, error_for_status
+from .errors import InvalidInputError, UntrainedModelWarning, error_for_status
 from .plans import MEASURE, measure_plan, plan_cache_path, read_cached, write_cached
-from .weights import OUTPUTS, PADDINGS, RESIZES, size_pair
+from .weights import OUTPUTS, PADDINGS, RESIZES, read_weights_file, size_pair
 
 
 class RelativeDepth(np.ndarray):
@@ -398,7 +398,11 @@ class Model:
         profiled passes' time."""
         level = _check_level(level, self.info)
         x = self._check_network_input(x)
-        if isinstance(repeats, bool) or not isinstance(repeats, int) or not 1 <= repeats <= 100000:
+        if (
+            isinstance(repeats, bool)
+            or not isinstance(repeats, (int, np.integer))
+            or not 1 <= repeats <= 100000
+        ):
             raise InvalidInputError(f"repeats must be an integer 1..100000, got {repeats!r}")
         max_rows = 64
         rows = ffi.new("pydnet_layer_profile[]", max_rows)
@@ -551,13 +555,8 @@ def load(
     if b"\0" in encoded:
         raise InvalidInputError(f"path {os.fspath(path)!r} contains a NUL character")
     if plan == MEASURE:
-        try:
-            with open(encoded, "rb") as f:
-                data = f.read()
-        except OSError as e:
-            raise WeightsIOError(
-                f"cannot read weights file {os.fspath(path)!r}: {e.strerror}"
-            ) from None
+        # read in Python, as the plan's cache key is the bytes; checked as the C loader checks
+        data = read_weights_file(path)
         return load_bytes(data, threads, os.fspath(path), isa=isa, conv=conv, plan=plan)
     options, _plan = _options(threads, isa, conv, plan)
     out = ffi.new("pydnet_model **")

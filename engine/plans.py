@@ -14,6 +14,7 @@ from __future__ import annotations
 import hashlib
 import os
 import platform
+import stat
 from pathlib import Path
 from typing import Any
 
@@ -100,17 +101,32 @@ def measure_plan(data: Any, options: Any, size: tuple[int, int], rounds: int = 5
 
 
 def read_cached(path: Path) -> str | None:
-    """The plan in cache file `path`, or None if there is none that could be one."""
+    """The plan in cache file `path`, or None if there is none that could be one (missing,
+    unreadable, not a regular file, or damaged): the plan is then measured again and the file
+    replaced."""
+    limit = int(lib.PYDNET_PLAN_SIZE)
     try:
-        with open(path, "rb") as f:
-            raw = f.read(int(lib.PYDNET_PLAN_SIZE))
+        # non-blocking: a FIFO in the cache is passed over, not waited on
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
+        try:
+            if not stat.S_ISREG(os.fstat(fd).st_mode):
+                return None
+            with open(fd, "rb", closefd=False) as f:
+                raw = f.read(limit + 1)
+        finally:
+            os.close(fd)
     except OSError:
+        return None
+    # write_cached stores a plan (under PYDNET_PLAN_SIZE characters) and a newline: anything
+    # longer, or with a NUL (what a crash can leave), is no plan of ours; _options would refuse
+    # it as if the caller had given it
+    if len(raw) > limit or b"\0" in raw:
         return None
     try:
         text = raw.decode("ascii").strip()
     except UnicodeDecodeError:
         return None
-    return text or None
+    return text if 0 < len(text) < limit else None
 
 
 def write_cached(path: Path, plan: str) -> None:

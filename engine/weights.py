@@ -14,7 +14,6 @@ import struct
 import zlib
 from collections.abc import Mapping
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -40,6 +39,7 @@ __all__ = [
     "parameter_count",
     "random_state",
     "read_weights",
+    "read_weights_file",
     "size_pair",
     "tf_same_pads",
     "write_weights",
@@ -647,20 +647,45 @@ def decode_weights(
     return desc, tensors
 
 
+# The largest weights file, as pydnet_load_from_file has it (MAX_FILE_SIZE in csrc/src/api.c).
+MAX_FILE_SIZE = 1 << 30
+
+
+def read_weights_file(path: str | os.PathLike[str]) -> bytes:
+    """The bytes of the weights file at ``path``, checked as pydnet_load_from_file checks it: a
+    regular file of at most MAX_FILE_SIZE bytes, else WeightsIOError (an OSError), before
+    anything is read; /dev/zero would be read forever, a FIFO wait for a writer."""
+    name = os.fsdecode(path)
+    too_large = "larger than 1 GiB, the most a weights file holds"
+    # non-blocking: opening a FIFO returns (to be refused) instead of waiting for a writer
+    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0)
+    data, problem = b"", None
+    try:
+        fd = os.open(path, flags | getattr(os, "O_BINARY", 0))
+        try:
+            st = os.fstat(fd)  # of what was opened, so that nothing can be swapped in between
+            if not stat.S_ISREG(st.st_mode):
+                problem = "not a regular file (a device, FIFO or folder); pass a weights.bin file"
+            elif st.st_size > MAX_FILE_SIZE:
+                problem = too_large
+            else:
+                with open(fd, "rb", closefd=False) as f:
+                    data = f.read(MAX_FILE_SIZE + 1)  # bounded: the file may grow meanwhile
+                if len(data) > MAX_FILE_SIZE:
+                    problem = too_large
+        finally:
+            os.close(fd)
+    except OSError as exc:
+        raise WeightsIOError(f"cannot read weights file {name}: {exc.strerror or exc}") from None
+    if problem is not None:
+        raise WeightsIOError(f"cannot read weights file {name}: {problem}")
+    return data
+
+
 def read_weights(path: str | os.PathLike[str]) -> tuple[Descriptor, dict[str, np.ndarray]]:
     """``decode_weights`` of the contents of the file at ``path``; its errors name the file, and
-    a file that cannot be read raises WeightsIOError (an OSError)."""
-    try:
-        # /dev/zero would be read forever, a FIFO wait for a writer
-        regular = stat.S_ISREG(os.stat(path).st_mode)
-        data = Path(path).read_bytes() if regular else b""
-    except OSError as exc:
-        raise WeightsIOError(f"cannot read weights file {path}: {exc.strerror or exc}") from None
-    if not regular:
-        raise WeightsIOError(
-            f"cannot read weights file {path}: not a regular file (a device, FIFO or folder); "
-            "pass a weights.bin file"
-        )
+    a file that cannot be read raises WeightsIOError (an OSError; see read_weights_file)."""
+    data = read_weights_file(path)
     try:
         return decode_weights(data)
     except WeightsFormatError as exc:

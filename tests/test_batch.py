@@ -333,6 +333,70 @@ def test_output_inside_the_input_tree_is_not_read_back(tree, weights, tmp_path, 
     assert files_under(work / "depth") == {f"{k}.png" for k in shown}
 
 
+def snapshot(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+
+def test_an_output_onto_an_input_is_refused_before_anything(tree, weights, tmp_path, capsys):
+    root, _ = tree
+    work = tmp_path / "photos"
+    work.mkdir()
+    shutil.copy(root / "a.jpg", work / "a.jpg")
+    shutil.copy(root / "b.png", work / "b.png")
+    before = snapshot(work)
+    # the folder into itself: b.png would be its own depth map (a.png would be new)
+    assert cli(work, "-o", work, *SIZE_ARG, weights=weights) == 2
+    err = capsys.readouterr().err
+    assert f"the output {work / 'b.png'} would replace the input {work / 'b.png'}" in err
+    assert "write to another folder or file name with -o" in err and "Traceback" not in err
+    # a file onto itself, and onto a symbolic link to itself
+    (work / "link.png").symlink_to("b.png")
+    for output in (work / "b.png", work / "link.png"):
+        assert cli(work / "b.png", "-o", output, *SIZE_ARG, weights=weights) == 2
+        assert f"would replace the input {work / 'b.png'}" in capsys.readouterr().err
+    (work / "link.png").unlink()
+    assert snapshot(work) == before  # nothing written, not even a.png
+    # the same file by another name: a hard link in the output folder
+    out = tmp_path / "out"
+    out.mkdir()
+    os.link(work / "b.png", out / "b.png")
+    assert cli(work, "-o", out, *SIZE_ARG, weights=weights) == 2
+    assert f"the output {out / 'b.png'} would replace the input" in capsys.readouterr().err
+    assert snapshot(work) == before and snapshot(out) == {"b.png": before["b.png"]}
+    # writing into the input tree stays allowed where no input is replaced
+    (out / "b.png").unlink()
+    assert cli(work, "-o", work, "--format", "npy", *SIZE_ARG, weights=weights) == 0
+    assert set(snapshot(work)) == {"a.jpg", "b.png", "a.npy", "b.npy"}
+
+
+def test_expand_refuses_outputs_onto_inputs(tmp_path):
+    src = tmp_path / "in"
+    (src / "v").mkdir(parents=True)
+    for name in ("v.mp4", "d.png", "v/000003.png", "v/7.png", "v/0000007.png"):
+        (src / name).write_bytes(b"")
+    with pytest.raises(InvalidInputError, match="would replace the input"):
+        batch.expand([str(src / "d.png")], str(src / "d.png"))
+    with pytest.raises(InvalidInputError, match="would replace the input"):
+        batch.expand([str(src / "*.png")], str(src))  # a glob into its own folder
+    # a video's frames (000000.png on) would replace the input v/000003.png
+    with pytest.raises(InvalidInputError, match=r"v/000003\.png would replace the input"):
+        batch.expand([str(src / "v.mp4"), str(src / "v" / "000003.png")], str(src), "png")
+    # names its frames never have are no frames of it
+    jobs = batch.expand([str(src / "v.mp4"), str(src / "v" / "7.png"),
+                         str(src / "v" / "0000007.png")], str(src), "png")  # fmt: skip
+    assert [Path(j.output).name for j in jobs] == ["v", "7.png", "0000007.png"]
+    # a frame's name that links to an input elsewhere: the write would go through the link
+    (tmp_path / "elsewhere.png").write_bytes(b"")
+    (src / "v" / "000004.png").symlink_to(tmp_path / "elsewhere.png")
+    with pytest.raises(
+        InvalidInputError, match=r"v/000004\.png would replace the input .*/elsewhere"
+    ):
+        batch.expand([str(src / "v.mp4"), str(tmp_path / "elsewhere.png")], str(src), "png")
+    assert batch.expand([str(src / "d.png")], str(tmp_path / "d.png"))[0].output == str(
+        tmp_path / "d.png"
+    )
+
+
 # ----------------------------------------------------------------------------- videos, camera
 
 
@@ -483,6 +547,29 @@ def test_skip_existing_finishes_a_killed_run(many, model, weights, tmp_path):
         assert (out / f"{name}.npy").stat().st_mtime_ns == mtime  # not written again
     for name, image in images.items():
         np.testing.assert_array_equal(np.load(out / f"{name}.npy"), model.infer(image))
+
+
+def test_skip_existing_keeps_only_files(many, weights, tmp_path, capsys):
+    """A folder at an output's name is no kept output: the run fails it, as without the flag."""
+    root, _ = many
+    src = tmp_path / "in"
+    src.mkdir()
+    shutil.copy(root / "p00.png", src / "a.png")
+    out = tmp_path / "out"
+    (out / "a.png").mkdir(parents=True)
+    for flags in ([], ["--skip-existing"]):
+        assert cli(src, "-o", out, *flags, weights=weights) == 1
+        captured = capsys.readouterr()
+        assert "0 written, 0 skipped, 1 failed" in captured.out, flags
+        assert "Is a directory" in captured.err
+    job = batch.expand([str(src)], str(out))[0]
+    assert batch.frames_to_do(job, batch.Options(skip_existing=True)) == 1
+    (out / "a.png").rmdir()
+    (out / "a.png").write_bytes(b"kept")
+    assert batch.frames_to_do(job, batch.Options(skip_existing=True)) == 0
+    assert cli(src, "-o", out, "--skip-existing", weights=weights) == 0
+    assert "0 written, 1 skipped, 0 failed" in capsys.readouterr().out
+    assert (out / "a.png").read_bytes() == b"kept"
 
 
 def test_sigterm_during_a_video_leaves_nothing_half_written(clip, weights, tmp_path):

@@ -53,6 +53,50 @@ def test_bad_image_and_unwritable_output(tmp_path, capsys):
     assert not (tmp_path / "missing").exists()
 
 
+@pytest.mark.parametrize(
+    "name,fmt,message",
+    [
+        ("s.png", "mp4", "-o {out} is a .png file but --format is mp4"),
+        ("s.npy", "png", "-o {out} is a .npy file but --format is png"),
+        ("s.pfm", "png16", "-o {out} is a .pfm file but --format is png16"),
+        ("s", "mp4", "--sample is a photograph: mp4 is for videos"),
+        ("s", None, "-o {out}: name a .png, .npy or .pfm file"),
+    ],
+)
+def test_sample_format_and_extension_must_agree(tmp_path, monkeypatch, capsys, name, fmt, message):
+    """Checked as for one image input, before the model loads (which would take seconds)."""
+    import pydnet_engine.cli as cli
+
+    monkeypatch.setattr(cli, "load_model", lambda args: pytest.fail("the model was loaded"))
+    out = tmp_path / name
+    args = ["--sample", "-o", str(out), *SIZE] + (["--format", fmt] if fmt else [])
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert message.format(out=out) in err and "Traceback" not in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_sample_png16_to_png_and_format_to_a_plain_name(tmp_path):
+    from PIL import Image
+
+    assert main(["--sample", "-o", str(tmp_path / "d.png"), "--format", "png16", *SIZE]) == 0
+    assert main(["--sample", "-o", str(tmp_path / "d"), "--format", "npy", *SIZE]) == 0
+    with Image.open(tmp_path / "d.png") as im:
+        assert im.mode.startswith("I")  # 16-bit grayscale, not the colour map
+    assert np.load(tmp_path / "d").shape == (512, 512)
+
+
+def test_camera_file_onto_itself_is_refused(tmp_path, monkeypatch, capsys):
+    import pydnet_engine.cli as cli
+
+    monkeypatch.setattr(cli, "load_model", lambda args: pytest.fail("the model was loaded"))
+    video = tmp_path / "drive.mp4"
+    video.write_bytes(b"a video")
+    assert main(["--camera", str(video), "--no-window", "-o", str(video)]) == 2
+    assert f"would replace the input {video}" in capsys.readouterr().err
+    assert video.read_bytes() == b"a video"
+
+
 def test_atomic_writer_gives_the_permissions_of_open(tmp_path):
     umask = os.umask(0o022)
     os.umask(umask)

@@ -4,7 +4,12 @@ the float64 reference with the tolerances of test_model.py."""
 
 from __future__ import annotations
 
+import os
 import re
+import subprocess
+import sys
+import textwrap
+import threading
 
 import numpy as np
 import pytest
@@ -437,6 +442,112 @@ def test_load_measure_refuses_bad_input_before_measuring(tmp_path, monkeypatch):
         pydnet_engine.load_bytes(small_bytes(), threads=-1, plan="measure")
     with pytest.raises(pydnet_engine.WeightsIOError, match="cannot read weights file"):
         pydnet_engine.load(tmp_path / "missing.bin", plan="measure")
+
+
+def returns_soon(call, seconds: float = 30.0):
+    """call(), run in a thread so that a call that blocks fails the test instead of hanging it."""
+    result = []
+    thread = threading.Thread(target=lambda: result.append(call()), daemon=True)
+    thread.start()
+    thread.join(seconds)
+    assert not thread.is_alive(), f"still blocked after {seconds} s"
+    return result[0]
+
+
+@pytest.mark.parametrize(
+    "damage",
+    ["nul", "nul inside", "plan size", "over plan size", "fifo"],
+)
+def test_damaged_cache_entry_is_measured_again(tmp_path, monkeypatch, damage):
+    """What a crash or a stray writer leaves in the cache is no plan the user gave: measured
+    again and replaced, never an error on every later load."""
+    monkeypatch.setenv("PYDNET_CACHE", str(tmp_path))
+    data = small_bytes()
+    first = pydnet_engine.load_bytes(data, threads=1, plan="measure")
+    (entry,) = (tmp_path / "plans").iterdir()
+    good = entry.read_text()
+    size = lib.PYDNET_PLAN_SIZE
+    entry.unlink()
+    if damage == "fifo":
+        os.mkfifo(entry)  # would block a plain open() until a writer came
+    else:
+        entry.write_bytes(
+            {
+                "nul": b"\0" * 64,
+                "nul inside": good.encode()[:20] + b"\0" + good.encode()[20:],
+                "plan size": b"x" * size,
+                "over plan size": b"x" * 3000,
+            }[damage]
+        )
+    assert returns_soon(lambda: plans.read_cached(entry)) is None
+    calls = []
+    real = plans.measure_plan
+    monkeypatch.setattr(
+        pydnet_engine.model, "measure_plan", lambda *a, **k: calls.append(1) or real(*a, **k)
+    )
+    again = pydnet_engine.load_bytes(data, threads=1, plan="measure")
+    assert len(calls) == 1 and parse(again.plan)
+    if damage != "fifo":  # a FIFO is not replaced (the atomic writer leaves what is not a file)
+        assert set(parse(entry.read_text().strip())) == set(parse(good.strip()))
+        assert plans.read_cached(entry) is not None
+    assert set(parse(again.plan)) == set(parse(first.plan))
+
+
+def test_read_cached_takes_a_plan_of_any_valid_length(tmp_path):
+    entry = tmp_path / "plan.txt"
+    longest = "x" * (lib.PYDNET_PLAN_SIZE - 1)
+    entry.write_text(longest + "\n")
+    assert plans.read_cached(entry) == longest
+    entry.write_text(" a=im2col \n")
+    assert plans.read_cached(entry) == "a=im2col"
+    entry.write_text("\n")
+    assert plans.read_cached(entry) is None
+
+
+def test_load_measure_reads_only_a_regular_file(tmp_path):
+    """load(path, plan="measure") reads the file in Python: checked as load(path) checks it, so
+    that a FIFO does not hang, /dev/zero does not fill memory and a sparse 1 GiB + 1 file is not
+    read. In a child process with a bounded address space and a time limit, so that a regression
+    fails instead of exhausting the machine."""
+    os.mkfifo(tmp_path / "fifo.bin")
+    big = tmp_path / "big.bin"
+    with open(big, "wb") as f:
+        f.truncate((1 << 30) + 1)  # sparse: no disk space
+    script = textwrap.dedent(
+        """
+        import resource, sys
+        resource.setrlimit(resource.RLIMIT_AS, (4 << 30, 4 << 30))
+        import pydnet_engine
+        for path in sys.argv[1:]:
+            try:
+                pydnet_engine.load(path, threads=1, plan="measure")
+                print(path, "loaded")
+            except pydnet_engine.WeightsIOError as e:
+                print(path, "refused:", e)
+        """
+    )
+    paths = [str(tmp_path / "fifo.bin"), "/dev/zero", str(tmp_path), str(big)]
+    env = {**os.environ, "PYDNET_CACHE": str(tmp_path / "cache")}
+    run = subprocess.run(
+        [sys.executable, "-c", script, *paths],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=env,
+    )
+    assert run.returncode == 0, run.stderr
+    lines = run.stdout.splitlines()
+    assert len(lines) == 4, run.stdout
+    for path, line in zip(paths[:3], lines):
+        assert line == (
+            f"{path} refused: cannot read weights file {path}: not a regular file (a device, "
+            "FIFO or folder); pass a weights.bin file"
+        )
+    assert lines[3] == (
+        f"{big} refused: cannot read weights file {big}: larger than 1 GiB, the most a weights "
+        "file holds"
+    )
+    assert not (tmp_path / "cache").exists()  # refused before any measurement
 
 
 def test_cpu_identity_names_this_cpu():

@@ -76,7 +76,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"export_onnx.py: error: {exc}", file=sys.stderr)
         return 2
     try:
-        file_size = write_onnx(model, args.output)
+        file_size = write_onnx(model, args.output, [args.weights])  # refuses to overwrite it
     except OSError as exc:
         print(f"export_onnx.py: error: cannot write the output: {exc}", file=sys.stderr)
         return 1

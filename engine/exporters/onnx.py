@@ -12,7 +12,7 @@ The ``onnx`` package is imported only inside the functions that need it.
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -21,7 +21,7 @@ import numpy as np
 
 from ..constants import MAX_INPUT_SIDE
 from ..errors import InvalidInputError, import_optional
-from ..files import write_atomically
+from ..files import refuse_overwriting, write_atomically
 from ..weights import Descriptor, check_tensors, read_weights, size_pair, tf_same_pads
 
 if TYPE_CHECKING:
@@ -266,8 +266,15 @@ def _package_version() -> str:
     return __version__
 
 
-def write_onnx(model: onnx.ModelProto, path: str | os.PathLike[str]) -> int:
-    """Writes ``model`` to ``path`` atomically (a complete file or none); returns its size."""
+def write_onnx(
+    model: onnx.ModelProto,
+    path: str | os.PathLike[str],
+    sources: Iterable[str | os.PathLike[str]] = (),
+) -> int:
+    """Writes ``model`` to ``path`` atomically (a complete file or none); returns its size.
+    sources: the files it was made from (its weights.bin): OutputError, before anything is
+    written, when ``path`` is one of them."""
+    refuse_overwriting(path, sources)
     data = model.SerializeToString()
     write_atomically(path, data)
     return len(data)
@@ -285,7 +292,7 @@ def export_onnx(
     """Exports a weights.bin file as an ONNX model (see ``weights_to_onnx``), written atomically."""
     desc, tensors = read_weights(weights_path)
     model = weights_to_onnx(desc, tensors, level=level, size=size, full_size=full_size, opset=opset)
-    file_size = write_onnx(model, onnx_path)
+    file_size = write_onnx(model, onnx_path, [weights_path])
     dims = [
         tuple(d.dim_value for d in v.type.tensor_type.shape.dim)
         for v in (model.graph.input[0], model.graph.output[0])

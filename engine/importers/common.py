@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from ..files import refuse_overwriting
 from ..weights import (
     Descriptor,
     describe_architecture,
@@ -49,9 +50,12 @@ def write_converted(
     desc: Descriptor,
     tensors: Mapping[str, np.ndarray],
     notes: Sequence[str],
+    sources: Iterable[str | os.PathLike[str]] = (),
 ) -> ConversionSummary:
     """Writes a converted model to ``output`` atomically; its summary. An OSError means the
-    output, never the model."""
+    output, never the model: OutputError, before anything is written, when ``output`` is one of
+    ``sources`` (the files the model was read from), which the write would replace."""
+    refuse_overwriting(output, sources)
     write_weights(output, tensors, desc)
     return ConversionSummary.written(output, desc, notes)
 

@@ -385,4 +385,5 @@ def convert_onnx(
     """Converts a PyD-Net ONNX graph to a weights.bin file (written atomically); see
     ``onnx_to_weights`` for what is accepted."""
     desc, tensors, notes = onnx_to_weights(path, input_size=input_size, untrained=untrained)
-    return write_converted(output, desc, tensors, [f"ONNX model {path}", *notes])
+    sources = [path] if isinstance(path, (str, os.PathLike)) else []  # not a ModelProto
+    return write_converted(output, desc, tensors, [f"ONNX model {path}", *notes], sources)

@@ -13,8 +13,10 @@ The variables are those of the authors' graphs, in one of two layouts, each vari
 
 from __future__ import annotations
 
+import glob
 import os
 import re
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -22,7 +24,7 @@ import numpy as np
 from ..errors import CheckpointError, InvalidInputError
 from ..weights import Descriptor, expected_shapes, inspect_tensors
 from .common import ConversionSummary, refusal, write_converted
-from .tf_bundle import TFCheckpoint
+from .tf_bundle import TFCheckpoint, resolve_prefix
 
 __all__ = ["convert_tf_checkpoint", "plan_tf_checkpoint", "tf_checkpoint_to_tensors"]
 
@@ -274,4 +276,6 @@ def convert_tf_checkpoint(
     desc, tensors, notes = tf_checkpoint_to_tensors(
         checkpoint, head=head, input_size=input_size, untrained=untrained
     )
-    return write_converted(output, desc, tensors, notes)
+    prefix = resolve_prefix(checkpoint)
+    files = [Path(f"{prefix}.index"), *prefix.parent.glob(glob.escape(prefix.name) + ".data-*")]
+    return write_converted(output, desc, tensors, notes, files)

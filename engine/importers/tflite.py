@@ -1128,4 +1128,5 @@ def convert_tflite(
     """Converts a PyD-Net TFLite model (mobile PyDNet++ and the family) to a weights.bin file,
     written atomically; see ``tflite_to_weights`` for what is accepted."""
     desc, tensors, notes = tflite_to_weights(path, untrained=untrained)
-    return write_converted(out_path, desc, tensors, notes)
+    sources = [path] if isinstance(path, (str, os.PathLike)) else []  # not the file's bytes
+    return write_converted(out_path, desc, tensors, notes, sources)

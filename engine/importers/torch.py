@@ -215,4 +215,5 @@ def convert_checkpoint(
     elif conventions:
         raise InvalidInputError("pass either desc or conventions, not both")
     tensors = state_dict_to_tensors(obj, desc)
-    return write_converted(output, desc, tensors, [f"PyTorch checkpoint {checkpoint}"])
+    notes = [f"PyTorch checkpoint {checkpoint}"]
+    return write_converted(output, desc, tensors, notes, [checkpoint])
