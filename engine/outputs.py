@@ -30,12 +30,13 @@ from typing import Any
 
 import numpy as np
 
-from .errors import PyDNetError
+from .errors import InvalidInputError, PyDNetError
 from .files import create_temporary, output_target, write_atomically
 from .media import require
 from .model import RelativeDepth
 
 FORMATS = ("png", "png16", "npy", "pfm", "mp4")
+IMAGE_FORMATS = FORMATS[:-1]  # what encode writes: one file per map
 EXTENSIONS = {"png": ".png", "png16": ".png", "npy": ".npy", "pfm": ".pfm", "mp4": ".mp4"}
 SCALE_KEY = "disparity_scale"
 
@@ -123,11 +124,66 @@ def _colour_table() -> np.ndarray:
 COLOUR_TABLE = _colour_table()
 
 
-def percentile_range(disparities: Iterable[np.ndarray]) -> tuple[float, float]:
-    """The colour range of some disparity maps together: their 1st and 99th percentiles."""
+def _check_disparity(disparity: Any, finite: bool = True) -> np.ndarray:
+    """disparity itself, once it is a non-empty HxW numpy array of real numbers (all finite
+    unless ``finite`` is False); else an InvalidInputError saying what is expected."""
+    if not isinstance(disparity, np.ndarray):
+        raise InvalidInputError(
+            f"the disparity must be a numpy array (HxW), got {type(disparity).__name__}; "
+            "use np.asarray first"
+        )
+    if isinstance(disparity, np.ma.MaskedArray):
+        raise InvalidInputError(
+            "the disparity is a masked array: its masked values would be drawn as they are; "
+            "pass disparity.filled(value) to choose what they hold"
+        )
+    if disparity.ndim != 2 or disparity.shape[0] == 0 or disparity.shape[1] == 0:
+        raise InvalidInputError(
+            f"the disparity must be a non-empty 2-D (height, width) array, got shape "
+            f"{disparity.shape}"
+        )
+    if disparity.dtype.kind not in "fiu":
+        raise InvalidInputError(
+            f"the disparity must hold real numbers (float or integer), got dtype {disparity.dtype}"
+        )
+    if finite and disparity.dtype.kind == "f" and not np.isfinite(disparity).all():
+        # a NaN would otherwise become an arbitrary colour (its cast to uint8 is undefined)
+        raise InvalidInputError(
+            "the disparity has NaN or infinite values, which have no colour or 16-bit value; "
+            "replace them first (np.nan_to_num) or write npy or pfm"
+        )
+    return disparity
+
+
+def _check_range(value_range: Any) -> tuple[float, float] | None:
+    """value_range as a (lo, hi) pair of floats, or None; an InvalidInputError unless it is a
+    pair of finite numbers with lo <= hi (equal ends come from a constant map)."""
+    if value_range is None:
+        return None
+    try:
+        lo, hi = (float(v) for v in value_range)
+    except (TypeError, ValueError):
+        raise InvalidInputError(
+            f"value_range must be a (min, max) pair of numbers or None, got {value_range!r}"
+        ) from None
+    if not (np.isfinite(lo) and np.isfinite(hi) and lo <= hi):
+        raise InvalidInputError(f"value_range must be finite with min <= max, got {value_range!r}")
+    return lo, hi
+
+
+def _percentiles(disparities: Iterable[np.ndarray]) -> tuple[float, float]:
     values = np.concatenate([np.asarray(d, np.float32).ravel() for d in disparities])
     lo, hi = np.percentile(values, [1.0, 99.0])
     return float(lo), float(hi)
+
+
+def percentile_range(disparities: Iterable[np.ndarray]) -> tuple[float, float]:
+    """The colour range of some disparity maps together (at least one, each as colorize takes
+    it): their 1st and 99th percentiles."""
+    maps = [_check_disparity(d) for d in disparities]
+    if not maps:
+        raise InvalidInputError("percentile_range needs at least one disparity map")
+    return _percentiles(maps)
 
 
 def colour_index(
@@ -135,8 +191,11 @@ def colour_index(
 ) -> np.ndarray:
     """HxW disparity -> HxW uint8 index into COLOUR_TABLE: value_range (lo, hi) maps to 0 and
     255 (values outside are clamped); None stretches this map's own 1st-99th percentiles. Near
-    is bright: a relative depth (larger is farther) is mapped the other way round."""
-    lo, hi = percentile_range([disparity]) if value_range is None else value_range
+    is bright: a relative depth (larger is farther) is mapped the other way round. The map must
+    be a non-empty HxW array of finite real numbers."""
+    _check_disparity(disparity)
+    value_range = _check_range(value_range)
+    lo, hi = _percentiles([disparity]) if value_range is None else value_range
     t = (np.asarray(disparity, np.float32) - np.float32(lo)) * np.float32(
         255.0 / max(float(hi - lo), 1e-12)
     )
@@ -232,7 +291,26 @@ def encode(
 ) -> bytes:
     """The file content of one disparity map in an image format (all but mp4). output_bound is
     ModelInfo.output_bound (see png16_top); ``image``, when given, goes beside the colour map
-    (png only)."""
+    (png only). The map must be a non-empty HxW array of real numbers, finite for png and png16
+    (npy and pfm store NaN and infinity as they are)."""
+    if not isinstance(fmt, str) or fmt not in IMAGE_FORMATS:
+        raise InvalidInputError(
+            f"not an image format: {fmt!r}; encode writes {', '.join(IMAGE_FORMATS)} "
+            "(videos go through VideoWriter)"
+        )
+    _check_disparity(disparity, finite=fmt in ("png", "png16"))
+    value_range = _check_range(value_range)
+    if fmt == "png16" and output_bound is not None:
+        try:
+            bound = float(output_bound)
+        except (TypeError, ValueError):
+            bound = float("nan")
+        if not (np.isfinite(bound) and bound > 0):  # 65535 must stand for a positive value
+            raise InvalidInputError(
+                f"output_bound must be a positive finite number or None, got {output_bound!r}"
+            )
+    if image is not None and fmt == "png":
+        _check_beside(image, disparity)
     if fmt == "png":
         if image is None:
             return encode_png(colour_index(disparity, value_range))
@@ -241,9 +319,34 @@ def encode(
         return encode_png16(disparity, png16_top(disparity, output_bound, value_range))
     if fmt == "npy":
         return encode_npy(disparity)
-    if fmt == "pfm":
-        return encode_pfm(disparity)
-    raise ValueError(f"not an image format: {fmt!r}")
+    return encode_pfm(disparity)
+
+
+def _check_beside(image: Any, disparity: np.ndarray) -> None:
+    """An InvalidInputError unless image can go beside the disparity's colour map: HxWx3, uint8
+    or float in [0, 1], as tall as the map."""
+    if (
+        not isinstance(image, np.ndarray)
+        or image.ndim != 3
+        or image.shape[2] != 3
+        or not (image.dtype == np.uint8 or image.dtype.kind == "f")
+    ):
+        got = (
+            f"shape {image.shape}, dtype {image.dtype}"
+            if isinstance(image, np.ndarray)
+            else type(image).__name__
+        )
+        raise InvalidInputError(
+            "the image beside the colour map must be an HxWx3 uint8 or float (0..1) numpy array, "
+            f"got {got}"
+        )
+    if image.shape[0] != disparity.shape[0]:
+        raise InvalidInputError(
+            f"the image beside the colour map must be as tall as the disparity: "
+            f"{image.shape[0]} rows against {disparity.shape[0]}"
+        )
+    if image.dtype.kind == "f" and not np.isfinite(image).all():
+        raise InvalidInputError("the image beside the colour map has NaN or infinite values")
 
 
 def write_file(path: str | os.PathLike[str], data: bytes) -> None:

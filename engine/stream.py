@@ -10,10 +10,13 @@ to the network's pace by a short queue.
 
 from __future__ import annotations
 
+import numbers
 import threading
 from collections import deque
 from collections.abc import Iterable, Iterator
 from typing import Any, Callable, Generic, TypeVar
+
+from .errors import InvalidInputError
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -134,14 +137,27 @@ class Pipeline(Generic[T, R]):
         latest_only: bool = False,
         depth: int = 2,
     ) -> None:
-        self._inbox = _Channel(1 if latest_only else depth, latest_only)
+        # Checked before any thread starts, so that a bad argument leaves nothing running.
+        try:
+            source = iter(items)
+        except TypeError:
+            raise InvalidInputError(
+                f"the source must be an iterable of frames (a list, a generator, a media.Video "
+                f"or a media.Camera), got {type(items).__name__}"
+            ) from None
+        if not callable(fn):
+            raise InvalidInputError(f"fn must be callable, got {type(fn).__name__}")
+        if isinstance(depth, bool) or not isinstance(depth, numbers.Integral) or depth < 1:
+            # a queue of 0 would never take an item: the reader would wait for ever
+            raise InvalidInputError(f"depth must be a positive integer, got {depth!r}")
+        self._inbox = _Channel(1 if latest_only else int(depth), latest_only)
         # Results are never dropped: with latest_only a slow consumer makes the network wait,
         # and the reader meanwhile keeps replacing the frame it will take next.
-        self._outbox = _Channel(1 if latest_only else depth, False)
+        self._outbox = _Channel(1 if latest_only else int(depth), False)
         # The threads hold the channels, not this object, so that dropping the iterator (a
         # `break` out of a for loop) collects it and __del__ stops them.
         self._reader = threading.Thread(
-            target=_read, args=(iter(items), self._inbox), name="pydnet-read", daemon=True
+            target=_read, args=(source, self._inbox), name="pydnet-read", daemon=True
         )
         self._worker = threading.Thread(
             target=_work, args=(fn, self._inbox, self._outbox), name="pydnet-infer", daemon=True

@@ -1,9 +1,10 @@
 """Decoding as a person expects (EXIF orientation, 16-bit and float, palette, CMYK, alpha, bomb
 refusal), video and camera readers, and the colour map; each against a reference computed
-here with numpy from the file's raw content."""
+here with numpy from the file's raw content. Also what the colour map and outputs.encode refuse."""
 
 from __future__ import annotations
 
+import io
 import subprocess
 import sys
 
@@ -11,9 +12,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from pydnet_engine import MissingDependencyError, PyDNetError, media
+from pydnet_engine import InvalidInputError, MissingDependencyError, PyDNetError, media
 from pydnet_engine.media import Camera, MediaError, Video, read_image
-from pydnet_engine.outputs import COLOUR_TABLE, colorize
+from pydnet_engine.outputs import COLOUR_TABLE, colorize, encode, percentile_range
 
 iio = pytest.importorskip("imageio.v3")
 pytest.importorskip("imageio_ffmpeg")
@@ -266,3 +267,75 @@ def test_colorize_range():
     np.testing.assert_array_equal(got[0, 75:], np.repeat(COLOUR_TABLE[-1:], 26, 0))  # >= 0.3
     index = np.clip(np.floor((d[0].astype(np.float64) - 0.1) / 0.2 * 255 + 0.5), 0, 255)
     np.testing.assert_array_equal(got[0], COLOUR_TABLE[index.astype(int)])
+
+
+# ---------------------------------------------------------------------------- bad maps
+
+
+@pytest.mark.parametrize(
+    "disparity, match",
+    [
+        (np.zeros((0, 0), np.float32), "non-empty 2-D"),
+        (np.zeros((0, 5), np.float32), "non-empty 2-D"),
+        (np.zeros((4, 5, 3), np.float32), r"2-D .* got shape \(4, 5, 3\)"),
+        (np.zeros(5, np.float32), "non-empty 2-D"),
+        (np.array([[0.1, np.nan]], np.float32), "NaN or infinite"),
+        (np.array([[0.1, np.inf]], np.float64), "NaN or infinite"),
+        (np.zeros((2, 2), bool), "real numbers"),
+        (np.zeros((2, 2), complex), "real numbers"),
+        ([[0.1, 0.2]], "numpy array"),
+        (np.ma.masked_array(np.zeros((2, 2)), [[1, 0], [0, 0]]), "masked"),
+    ],
+)
+def test_colorize_refuses_what_has_no_colour_map(disparity, match):
+    """An empty map used to raise IndexError; NaN and 3-D maps gave garbage colours."""
+    with pytest.raises(InvalidInputError, match=match):
+        colorize(disparity)
+    with pytest.raises(InvalidInputError, match=match):
+        encode(disparity, "png", output_bound=None)
+
+
+@pytest.mark.parametrize(
+    "value_range", [(0.0, float("nan")), (0.3, 0.1), (0.0, float("inf")), (0.1,), "ab"]
+)
+def test_colorize_refuses_a_bad_range(value_range):
+    with pytest.raises(InvalidInputError, match="value_range"):
+        colorize(np.zeros((2, 2), np.float32), value_range)
+
+
+def test_colour_range_of_a_constant_map_is_allowed():
+    """Equal ends are what percentile_range gives for a constant map."""
+    flat = np.full((3, 4), 0.2, np.float32)
+    assert percentile_range([flat]) == pytest.approx((0.2, 0.2))
+    np.testing.assert_array_equal(
+        colorize(flat, (0.2, 0.2)), np.broadcast_to(COLOUR_TABLE[0], (3, 4, 3))
+    )
+    with pytest.raises(InvalidInputError, match="at least one"):
+        percentile_range([])
+
+
+def test_encode_checks_its_arguments():
+    d = np.linspace(0.0, 0.3, 12, dtype=np.float32).reshape(3, 4)
+    with pytest.raises(InvalidInputError, match="2-D"):  # was IndexError in encode_pfm
+        encode(np.zeros(5, np.float32), "pfm", output_bound=None)
+    with pytest.raises(InvalidInputError, match="not an image format: 'mp4'"):
+        encode(d, "mp4", output_bound=None)
+    with pytest.raises(InvalidInputError, match="NaN or infinite"):
+        encode(np.full((2, 2), np.nan, np.float32), "png16", output_bound=None)
+    for bound in (0.0, -1.0, float("nan")):
+        with pytest.raises(InvalidInputError, match="output_bound"):
+            encode(d, "png16", output_bound=bound)
+    with pytest.raises(InvalidInputError, match="as tall as the disparity"):
+        encode(d, "png", output_bound=None, image=np.zeros((4, 4, 3), np.uint8))
+    with pytest.raises(InvalidInputError, match="HxWx3"):
+        encode(d, "png", output_bound=None, image=np.zeros((3, 4), np.uint8))
+
+
+def test_npy_and_pfm_keep_nan_and_infinity():
+    """They store float32 as it is: a NaN hole is data there, not a colour to invent."""
+    d = np.array([[0.1, np.nan], [np.inf, 0.2]], np.float32)
+    back = np.load(io.BytesIO(encode(d, "npy", output_bound=None)))
+    np.testing.assert_array_equal(back, d)
+    pfm = encode(d, "pfm", output_bound=None)
+    assert pfm.startswith(b"Pf\n2 2\n-1.0\n")
+    np.testing.assert_array_equal(np.frombuffer(pfm[-16:], "<f4").reshape(2, 2)[::-1], d)

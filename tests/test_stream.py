@@ -174,3 +174,25 @@ def test_level_and_size_are_checked_before_reading(model):
     with pytest.raises(InvalidInputError, match="size"):
         model.stream(source(), 1, size=(100, 100))
     assert read == []
+
+
+@pytest.mark.parametrize("source", [5, None, 2.5])
+def test_a_source_that_is_not_iterable_is_refused_before_any_thread(model, source):
+    """It used to be a TypeError from iter(); now the family's error, naming what is taken."""
+    before = threading.active_count()
+    with pytest.raises(InvalidInputError, match="iterable of frames") as caught:
+        model.stream(source, 1, size=SIZE)
+    assert type(source).__name__ in str(caught.value)
+    assert threading.active_count() == before
+
+
+def test_pipeline_arguments_are_checked():
+    from pydnet_engine.stream import Pipeline
+
+    with pytest.raises(InvalidInputError, match="fn must be callable"):
+        Pipeline([1, 2], "not a function")
+    # a queue of 0 would never take an item, and the first next() would wait for ever
+    for depth in (0, -1, 1.5, True):
+        with pytest.raises(InvalidInputError, match="depth must be a positive integer"):
+            Pipeline([1, 2], lambda x: x, depth=depth)
+    assert list(Pipeline([1, 2], lambda x: 2 * x, depth=np.int64(1))) == [(1, 2), (2, 4)]

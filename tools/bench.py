@@ -248,6 +248,10 @@ def main(argv: list[str] | None = None) -> int:
     except (pydnet_engine.PyDNetError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    # A level without output would make every engine worker fail, and nothing be measured.
+    bad = [level for level in args.levels if not 1 <= level <= info.output_levels]
+    if bad:
+        parser.error(f"--levels {bad}: this model has output levels 1..{info.output_levels}")
     with tempfile.TemporaryDirectory() as tmp:
         x_path = os.path.join(tmp, "input.npy")
         np.save(x_path, x)

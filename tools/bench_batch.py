@@ -26,6 +26,7 @@ import argparse
 import os
 import resource
 import statistics
+import sys
 import tempfile
 import threading
 import time
@@ -76,24 +77,45 @@ def cpu_seconds() -> float:
     )
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="bench_batch.py", description=__doc__.split("\n\n")[0])
     parser.add_argument("weights", nargs="?", help="weights.bin (default: the smooth stand-in)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--level", type=int, default=1)
     parser.add_argument("--rounds", type=int, default=3)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
+    # the medians need a round at least, the model a thread; levels count from 1
+    for name in ("threads", "level", "rounds"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name} must be at least 1, got {getattr(args, name)}")
 
     import pydnet_engine
     from pydnet_engine import batch
+    from pydnet_engine.errors import import_optional
     from pydnet_engine.media import Video
 
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", pydnet_engine.UntrainedModelWarning)
-        if args.weights is None:
-            model = pydnet_engine.load_bytes(smooth_stand_in(), threads=args.threads)
-        else:
-            model = pydnet_engine.load(args.weights, threads=args.threads)
+    try:
+        # what make_inputs needs, asked for before the model is loaded
+        for module, package, extra in (
+            ("imageio.v3", "imageio", "video"),
+            ("imageio_ffmpeg", "imageio-ffmpeg", "video"),
+            ("skimage.data", "scikit-image", "sample"),
+        ):
+            import_optional(module, "tools/bench_batch.py", package, extra)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", pydnet_engine.UntrainedModelWarning)
+            if args.weights is None:
+                model = pydnet_engine.load_bytes(smooth_stand_in(), threads=args.threads)
+            else:
+                model = pydnet_engine.load(args.weights, threads=args.threads)
+    except pydnet_engine.PyDNetError as e:
+        print(f"bench_batch.py: error: {e}", file=sys.stderr)
+        return 1
+    # checked before the inputs are made: a level without output would fail every run
+    if args.level > model.info.output_levels:
+        parser.error(
+            f"--level {args.level}: this model has output levels 1..{model.info.output_levels}"
+        )
     options = batch.Options(level=args.level)
     with tempfile.TemporaryDirectory() as work:
         video, jpegs = make_inputs(work, 300, 200)
@@ -133,7 +155,11 @@ def main() -> None:
                 jobs = batch.expand(inputs, out, fmt)
                 start, used = time.perf_counter(), cpu_seconds()
                 summary = batch.run(jobs, model, options, progress=False)
-                assert summary.failed == 0 and not summary.aborted, summary.text()
+                if summary.failed or summary.aborted:
+                    print(
+                        f"bench_batch.py: error: {name} failed: {summary.text()}", file=sys.stderr
+                    )
+                    return 1
                 rate = summary.frames / (time.perf_counter() - start)
                 cpu[name].append((cpu_seconds() - used) / summary.frames)
                 after = network_block()  # the load drifts: compare with the blocks either side
@@ -151,7 +177,8 @@ def main() -> None:
                 f"  {name:18s} {statistics.median(values):6.2f} frames/s{ratio}; "
                 f"{statistics.median(cpu[name]) * 1e3:.1f} ms CPU per frame"
             )
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

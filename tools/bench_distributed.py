@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import tempfile
 import threading
 import time
@@ -27,6 +28,8 @@ import warnings
 from typing import Any, Callable
 
 import numpy as np
+
+from pydnet_engine.inputs import parse_size
 
 
 def make_images(folder: str, count: int, size: tuple[int, int]) -> str:
@@ -93,23 +96,54 @@ class CpuTime:
         self.seconds = time.process_time() - self.own + ticks / os.sysconf("SC_CLK_TCK")
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="bench_distributed.py", description=__doc__.split("\n\n")[0]
+    )
     parser.add_argument("--weights", help="weights.bin (default: the bundled model)")
     parser.add_argument("--images", type=int, default=400)
-    parser.add_argument("--size", default="256x512", help="HxW of the images (default 256x512)")
+    parser.add_argument(
+        "--size", type=parse_size, default="256x512", help="HxW of the images (default 256x512)"
+    )
     parser.add_argument("--threads", type=int, default=2, help="CPUs of each setup (default 2)")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
+    if args.threads < 1:
+        parser.error(f"--threads must be at least 1, got {args.threads}")
+    if args.images < 10:  # the CPU per frame is that of a run less that of a first run
+        parser.error(
+            f"--images must be at least 10 (each setup first runs on a tenth of them), got "
+            f"{args.images}"
+        )
+
+    import pydnet_engine
+    from pydnet_engine import batch, distributed
+    from pydnet_engine.errors import import_optional
+
+    size = args.size
+    n = args.threads
+    # Loaded (and the dependencies asked for) before the images are made, so that bad weights
+    # or a missing package stop here.
+    try:
+        import_optional("ray", "tools/bench_distributed.py", "ray", "ray")
+        import_optional("skimage.data", "tools/bench_distributed.py", "scikit-image", "sample")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", pydnet_engine.UntrainedModelWarning)
+            model = (
+                pydnet_engine.load(args.weights, n)
+                if args.weights
+                else pydnet_engine.load_bundled(n)
+            )
+    except pydnet_engine.PyDNetError as e:
+        print(f"bench_distributed.py: error: {e}", file=sys.stderr)
+        return 1
+    try:
+        model.network_size(size)
+    except pydnet_engine.InvalidInputError as e:
+        parser.error(str(e))
 
     import ray
     from ray.cluster_utils import Cluster
 
-    import pydnet_engine
-    from pydnet_engine import batch, distributed
-    from pydnet_engine.inputs import parse_size
-
-    size = parse_size(args.size)
-    n = args.threads
     print(f"load average before: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
     with tempfile.TemporaryDirectory(prefix="pydnet-bench-", dir="/tmp") as work:
         images = make_images(work, args.images, size)
@@ -136,14 +170,6 @@ def main() -> None:
             else:
                 local[:] = [frame, frame_cpu]
             return summary, line
-
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", pydnet_engine.UntrainedModelWarning)
-            model = (
-                pydnet_engine.load(args.weights, n)
-                if args.weights
-                else pydnet_engine.load_bundled(n)
-            )
 
         def locally(jobs: list[batch.Job]) -> batch.Summary:
             return batch.run(jobs, model, options, progress=False)
@@ -187,6 +213,7 @@ def main() -> None:
         same = all(_read(work, name) == local_files for name, _, _ in setups)
         print(f"every run's {len(local_files)} outputs equal to the local runner's: {same}")
     print(f"load average after: {' '.join(f'{v:.2f}' for v in os.getloadavg())}")
+    return 0
 
 
 class _Echo:
@@ -229,4 +256,4 @@ def _read(work: str, name: str) -> list[bytes]:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

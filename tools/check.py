@@ -15,6 +15,7 @@ for Winograd and auto, or --tolerance), 2 on bad input.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import warnings
 
@@ -39,10 +40,21 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--threads", type=int, help="engine threads (default: all cores)")
     args = parser.parse_args(argv)
-
-    import torch
+    # NaN would pass every comparison (abs_err > nan is False), infinity would pass everything
+    if args.tolerance is not None and not (math.isfinite(args.tolerance) and args.tolerance >= 0):
+        parser.error(f"--tolerance must be a finite number >= 0, got {args.tolerance:g}")
+    if args.threads is not None and args.threads < 1:
+        parser.error(f"--threads must be at least 1, got {args.threads}")
 
     import pydnet_engine
+    from pydnet_engine.errors import import_optional
+
+    try:
+        torch = import_optional("torch", "tools/check.py", "torch", "torch")
+    except pydnet_engine.MissingDependencyError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
     from pydnet_engine import torch_reference as ref
     from pydnet_engine.importers.torch import load_checkpoint, state_dict_to_tensors
     from pydnet_engine.weights import read_weights
@@ -79,8 +91,10 @@ def main(argv: list[str] | None = None) -> int:
             got = m.run_network(x, level).astype(np.float64)
             abs_err = float(np.abs(got - want).max())
             rel_err = float((np.abs(got - want) / np.maximum(np.abs(want), 1e-12)).max())
-            limit = args.tolerance or (1e-5 if conv == "im2col" else 1e-4)
-            if abs_err > limit:
+            limit = args.tolerance
+            if limit is None:  # not `or`: --tolerance 0 is a tolerance
+                limit = 1e-5 if conv == "im2col" else 1e-4
+            if not abs_err <= limit:  # a NaN error fails too
                 failed.append(f"level {level} {conv}: {abs_err:.3e} > {limit:g}")
             row += f"{abs_err:12.3e}/{rel_err:.2e}"
         print(row + f"   [{want.min():.4f}, {want.max():.4f}]")

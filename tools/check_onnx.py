@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import sys
 import tempfile
 import warnings
@@ -69,13 +70,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tolerance", type=float, default=1e-5, help="max abs difference")
     parser.add_argument("--no-torch", action="store_true", help="skip the torch.onnx route")
     args = parser.parse_args(argv)
+    # NaN would fail every route and infinity pass any difference
+    if not (math.isfinite(args.tolerance) and args.tolerance >= 0):
+        parser.error(f"--tolerance must be a finite number >= 0, got {args.tolerance:g}")
 
     import pydnet_engine
+    from pydnet_engine.errors import import_optional
     from pydnet_engine.exporters.onnx import export_onnx
     from pydnet_engine.importers.onnx import convert_onnx
     from pydnet_engine.weights import read_weights
 
     try:
+        # asked for first: each route needs them after the engine has run
+        import_optional("onnx", "tools/check_onnx.py", "onnx", "onnx")
+        import_optional("onnxruntime", "tools/check_onnx.py", "onnxruntime", "test")
+        if not args.no_torch:
+            import_optional("torch", "the torch.onnx route (or --no-torch)", "torch", "torch")
         model = pydnet_engine.load(args.weights)
         size = model.network_size(args.size)
         x = model.prepare(load_image(args.image)[0], size=size)

@@ -20,7 +20,8 @@ Each target starts from a corpus of valid files made here: small PyD-Nets saved 
 torch.onnx.export, plus the authors' checkpoint indexes in ../shared/fixtures when present.
 Only the package's error family (PyDNetError) may come out of a reader; any other exception, and
 for an import that succeeds a weights.bin that the C loader refuses, is a finding: the input is
-saved as DIR/crash-* and the exit status is 1. Without --runs or --seconds a run lasts 30 s.
+saved as DIR/crash-* and the exit status is 1 (2: a bad argument, or atheris or what a target's
+seeds are made with not installed). Without --runs or --seconds a run lasts 30 s.
 
     python tools/fuzz.py onnx --runs 100000          # a long run: 100,000 executions
     python tools/fuzz.py ppm --runs 1000000
@@ -33,7 +34,9 @@ corpus that a run grows, so that the next run starts from it.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -301,12 +304,40 @@ def _limits(args: argparse.Namespace) -> list[str]:
     return out
 
 
+# What each Python target's seed corpus is made with (tools/fuzz.py's seeders), as pip names.
+SEED_NEEDS = {
+    "tf_bundle": ("tensorflow",),
+    "onnx": ("torch", "onnx"),
+    "tflite": ("tensorflow", "tflite"),
+}
+
+
+def _missing(modules: tuple[str, ...]) -> list[str]:
+    return [m for m in modules if importlib.util.find_spec(m) is None]
+
+
 def _run_python(args: argparse.Namespace) -> int:
+    # Checked here, before the seeds are made: the worker would die on its first import.
+    if _missing(("atheris",)):
+        print(
+            "fuzz.py: error: the Python targets need atheris (libFuzzer's engine for Python): "
+            "pip install atheris",
+            file=sys.stderr,
+        )
+        return 2  # not 1: that is a finding
+    replay = any(not a.startswith("-") for a in args.libfuzzer)
+    missing = [] if replay else _missing(SEED_NEEDS[args.target])
+    if missing:
+        print(
+            f"fuzz.py: error: the {args.target} target's seeds are made with "
+            f"{' and '.join(missing)}: pip install {' '.join(missing)}",
+            file=sys.stderr,
+        )
+        return 2
     work = Path(args.work or ROOT / "csrc" / "build" / "fuzz-py" / args.target).resolve()
     seeds, corpus = work / "seeds", work / "corpus"
     for folder in (seeds, corpus):
         folder.mkdir(parents=True, exist_ok=True)
-    replay = any(not a.startswith("-") for a in args.libfuzzer)
     if not replay:
         for old in seeds.iterdir():
             old.unlink()
@@ -332,6 +363,12 @@ def _run_python(args: argparse.Namespace) -> int:
 
 
 def _run_c(args: argparse.Namespace) -> int:
+    if shutil.which("make") is None:
+        print(
+            "fuzz.py: error: the C targets are built with make and clang: install both",
+            file=sys.stderr,
+        )
+        return 2
     build = args.work or "build/fuzz"
     command = ["make", "-C", str(ROOT / "csrc"), f"BUILD={build}", C_TARGETS[args.target]]
     if args.runs is None and args.seconds is None:
@@ -366,6 +403,11 @@ def main(argv: list[str] | None = None) -> int:
         "libfuzzer", nargs="*", help="after --: libFuzzer options or inputs to replay"
     )
     args = parser.parse_args(argv)
+    # libFuzzer takes a negative -runs and -max_total_time=0 as no limit: not what was asked
+    for name in ("runs", "seconds"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            parser.error(f"--{name} must be at least 1, got {value}")
     if args.target in C_TARGETS:
         return _run_c(args)
     return _run_python(args)

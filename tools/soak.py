@@ -14,12 +14,14 @@ the reference bit for bit. The resident memory (RSS) is sampled every few second
 
 Prints the calls made, mismatches, expected refusals, other errors and the RSS at the start
 (after a warm-up), the end and its maximum; exits 1 on a mismatch or an error other than the
-expected refusals. Not part of the test suite (it runs for minutes): run it under nice.
+expected refusals (or weights that cannot be loaded), 2 on a bad argument. Not part of the test
+suite (it runs for minutes): run it under nice.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import threading
 import time
@@ -153,15 +155,28 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cases", type=int, default=66, help="good cases in the pool (66)")
     parser.add_argument("--seed", type=int, default=15)
     args = parser.parse_args(argv)
+    # Without these a soak would check nothing and still exit 0.
+    if not (math.isfinite(args.minutes) and args.minutes > 0):
+        parser.error(f"--minutes must be a positive number, got {args.minutes:g}")
+    for name in ("threads", "model_threads", "cases"):
+        if getattr(args, name) < 1:
+            option = "--" + name.replace("_", "-")
+            parser.error(f"{option} must be at least 1, got {getattr(args, name)}")
+    if args.seed < 0:  # numpy's generators take no negative seed
+        parser.error(f"--seed must not be negative, got {args.seed}")
 
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", pydnet_engine.UntrainedModelWarning)
-        if args.weights:
-            shared = pydnet_engine.load(args.weights, threads=args.model_threads)
-            single = pydnet_engine.load(args.weights, threads=1)
-        else:
-            shared = pydnet_engine.load_bundled(threads=args.model_threads)
-            single = pydnet_engine.load_bundled(threads=1)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", pydnet_engine.UntrainedModelWarning)
+            if args.weights:
+                shared = pydnet_engine.load(args.weights, threads=args.model_threads)
+                single = pydnet_engine.load(args.weights, threads=1)
+            else:
+                shared = pydnet_engine.load_bundled(threads=args.model_threads)
+                single = pydnet_engine.load_bundled(threads=1)
+    except pydnet_engine.PyDNetError as e:
+        print(f"soak.py: error: {e}", file=sys.stderr)
+        return 1
     cases = make_cases(shared, args.seed, args.cases)
     print(f"soak.py: {shared!r}")
     print(f"  {len(cases)} cases ({sum(c.bad for c in cases)} bad), references from threads=1")
