@@ -39,6 +39,11 @@ class WeightsIOError(PyDNetError, OSError):
     """A weights file that cannot be opened or read."""
 
 
+class OutputError(PyDNetError, OSError):
+    """An output that cannot be written: missing or read-only folder, full disk, a directory in
+    the way, or an input it would replace. Nothing is left at the output's name."""
+
+
 class DownloadError(PyDNetError, OSError):
     """A released model that cannot be downloaded, verified or installed in the cache."""
 

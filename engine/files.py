@@ -17,6 +17,8 @@ import sys
 from collections.abc import Iterable
 from pathlib import Path
 
+from .errors import OutputError
+
 # What a path can hold besides a regular file, a folder or a link, in words.
 _KINDS = (
     (stat.S_ISCHR, "a character device"),
@@ -160,8 +162,6 @@ def refuse_overwriting(
     source = overwritten_source(output, sources)
     if source is None:
         return
-    from .outputs import OutputError  # here, as outputs imports this module
-
     raise OutputError(
         f"the output {os.fspath(output)} is the input {source} (the same file): writing it "
         "would destroy the input; nothing was written: give another output file"

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import InvalidInputError, PyDNetError
+from .errors import InvalidInputError, OutputError
 from .files import create_temporary, output_target, write_atomically
 from .media import require
 from .model import RelativeDepth
@@ -43,11 +43,6 @@ SCALE_KEY = "disparity_scale"
 # A colour range taken from the first frames of a sequence: enough to be stable, few enough to
 # keep in memory before the first frame can be written.
 RANGE_FRAMES = 10
-
-
-class OutputError(PyDNetError, OSError):
-    """An output that cannot be written: missing or read-only folder, full disk, a directory in
-    the way. Nothing is left at the output's name."""
 
 
 # What to do about the errors an output location gives, by errno.
