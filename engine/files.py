@@ -1,6 +1,6 @@
-"""Writing output files: the one atomic writer of the package (weights.bin, .onnx, depth maps),
-the check that an output is not one of its inputs, and the package's cache folder (released
-models, measured plans).
+"""Reading and writing files: the one checked reader of the package's inputs (weights.bin,
+cached plans), the one atomic writer (weights.bin, .onnx, depth maps), the check that an output
+is not one of its inputs, and the package's cache folder (released models, measured plans).
 
 An output replaces a regular file, or appears at a new path; it never replaces what is not a
 regular file (a device such as /dev/null, a FIFO, a socket, a folder). A symbolic link at the
@@ -26,6 +26,36 @@ _KINDS = (
     (stat.S_ISFIFO, "a FIFO (named pipe)"),
     (stat.S_ISSOCK, "a socket"),
 )
+
+
+class NotRegularFileError(OSError):
+    """read_regular_file's path names a device, FIFO, socket or folder."""
+
+
+class FileTooLargeError(OSError):
+    """read_regular_file's file holds more than the limit."""
+
+
+def read_regular_file(path: str | os.PathLike[str], limit: int) -> bytes:
+    """The bytes of the regular file at ``path``, which holds at most ``limit`` of them. Checks
+    what was opened before reading: /dev/zero would be read forever, and a FIFO, opened
+    non-blocking, is refused instead of waited on. Raises NotRegularFileError, FileTooLargeError
+    (also for a file that grew past ``limit`` while read) or the OSError of the open or read."""
+    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0)
+    fd = os.open(path, flags | getattr(os, "O_BINARY", 0))
+    try:
+        st = os.fstat(fd)  # of what was opened, so that nothing can be swapped in between
+        if not stat.S_ISREG(st.st_mode):
+            raise NotRegularFileError(errno.EINVAL, "not a regular file", os.fsdecode(path))
+        if st.st_size > limit:
+            raise FileTooLargeError(errno.EFBIG, "file too large", os.fsdecode(path))
+        with open(fd, "rb", closefd=False) as f:
+            data = f.read(limit + 1)  # bounded: the file may grow meanwhile
+    finally:
+        os.close(fd)
+    if len(data) > limit:
+        raise FileTooLargeError(errno.EFBIG, "file too large", os.fsdecode(path))
+    return data
 
 
 def output_target(path: str | os.PathLike[str]) -> tuple[Path, os.stat_result | None]:

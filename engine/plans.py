@@ -14,13 +14,12 @@ from __future__ import annotations
 import hashlib
 import os
 import platform
-import stat
 from pathlib import Path
 from typing import Any
 
 from ._pydnet import ffi, lib
 from .errors import error_for_status
-from .files import cache_dir, write_atomically
+from .files import cache_dir, read_regular_file, write_atomically
 
 __all__ = ["MEASURE", "cpu_identity", "measure_plan", "plan_cache_path"]
 
@@ -106,21 +105,13 @@ def read_cached(path: Path) -> str | None:
     replaced."""
     limit = int(lib.PYDNET_PLAN_SIZE)
     try:
-        # non-blocking: a FIFO in the cache is passed over, not waited on
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
-        try:
-            if not stat.S_ISREG(os.fstat(fd).st_mode):
-                return None
-            with open(fd, "rb", closefd=False) as f:
-                raw = f.read(limit + 1)
-        finally:
-            os.close(fd)
+        # a FIFO in the cache is passed over, not waited on; anything longer than a plan, or
+        # with a NUL (what a crash can leave), is no plan of ours: _options would refuse it as
+        # if the caller had given it
+        raw = read_regular_file(path, limit)
     except OSError:
         return None
-    # write_cached stores a plan (under PYDNET_PLAN_SIZE characters) and a newline: anything
-    # longer, or with a NUL (what a crash can leave), is no plan of ours; _options would refuse
-    # it as if the caller had given it
-    if len(raw) > limit or b"\0" in raw:
+    if b"\0" in raw:
         return None
     try:
         text = raw.decode("ascii").strip()

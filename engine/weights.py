@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 import os
-import stat
 import struct
 import zlib
 from collections.abc import Mapping
@@ -19,7 +18,7 @@ import numpy as np
 
 from .constants import FORMAT_VERSION, MAX_INPUT_SIDE
 from .errors import InvalidInputError, WeightsFormatError, WeightsIOError
-from .files import write_atomically
+from .files import FileTooLargeError, NotRegularFileError, read_regular_file, write_atomically
 
 __all__ = [
     "FORMAT_VERSION",
@@ -656,30 +655,15 @@ def read_weights_file(path: str | os.PathLike[str]) -> bytes:
     regular file of at most MAX_FILE_SIZE bytes, else WeightsIOError (an OSError), before
     anything is read; /dev/zero would be read forever, a FIFO wait for a writer."""
     name = os.fsdecode(path)
-    too_large = "larger than 1 GiB, the most a weights file holds"
-    # non-blocking: opening a FIFO returns (to be refused) instead of waiting for a writer
-    flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0)
-    data, problem = b"", None
     try:
-        fd = os.open(path, flags | getattr(os, "O_BINARY", 0))
-        try:
-            st = os.fstat(fd)  # of what was opened, so that nothing can be swapped in between
-            if not stat.S_ISREG(st.st_mode):
-                problem = "not a regular file (a device, FIFO or folder); pass a weights.bin file"
-            elif st.st_size > MAX_FILE_SIZE:
-                problem = too_large
-            else:
-                with open(fd, "rb", closefd=False) as f:
-                    data = f.read(MAX_FILE_SIZE + 1)  # bounded: the file may grow meanwhile
-                if len(data) > MAX_FILE_SIZE:
-                    problem = too_large
-        finally:
-            os.close(fd)
+        return read_regular_file(path, MAX_FILE_SIZE)
+    except NotRegularFileError:
+        problem = "not a regular file (a device, FIFO or folder); pass a weights.bin file"
+    except FileTooLargeError:
+        problem = "larger than 1 GiB, the most a weights file holds"
     except OSError as exc:
-        raise WeightsIOError(f"cannot read weights file {name}: {exc.strerror or exc}") from None
-    if problem is not None:
-        raise WeightsIOError(f"cannot read weights file {name}: {problem}")
-    return data
+        problem = exc.strerror or str(exc)
+    raise WeightsIOError(f"cannot read weights file {name}: {problem}")
 
 
 def read_weights(path: str | os.PathLike[str]) -> tuple[Descriptor, dict[str, np.ndarray]]:
