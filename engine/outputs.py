@@ -150,6 +150,9 @@ def _check_disparity(disparity: Any, finite: bool = True) -> np.ndarray:
     return disparity
 
 
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
 def _check_range(value_range: Any) -> tuple[float, float] | None:
     """value_range as a (lo, hi) pair of floats, or None; an InvalidInputError unless it is a
     pair of finite numbers with lo <= hi (equal ends come from a constant map)."""
@@ -191,10 +194,14 @@ def colour_index(
     _check_disparity(disparity)
     value_range = _check_range(value_range)
     lo, hi = _percentiles([disparity]) if value_range is None else value_range
-    t = (np.asarray(disparity, np.float32) - np.float32(lo)) * np.float32(
-        255.0 / max(float(hi - lo), 1e-12)
-    )
-    index = np.clip(t + np.float32(0.5), 0.0, 255.0).astype(np.uint8)
+    if max(abs(lo), abs(hi), hi - lo) <= _FLOAT32_MAX:
+        with np.errstate(over="ignore"):  # an infinite t, far outside the range, clips right
+            t = (np.asarray(disparity, np.float32) - np.float32(lo)) * np.float32(
+                255.0 / max(hi - lo, 1e-12)
+            )
+    else:  # a range wider than float32 holds (-1e308:1e308): float64, by halves, not to overflow
+        t = (np.asarray(disparity, np.float64) / 2 - lo / 2) * (255.0 / (hi / 2 - lo / 2))
+    index = np.clip(t + 0.5, 0.0, 255.0).astype(np.uint8)
     return 255 - index if isinstance(disparity, RelativeDepth) else index
 
 

@@ -14,7 +14,7 @@ from PIL import Image
 
 from pydnet_engine import InvalidInputError, MissingDependencyError, PyDNetError, media
 from pydnet_engine.media import Camera, MediaError, Video, read_image
-from pydnet_engine.outputs import COLOUR_TABLE, colorize, encode, percentile_range
+from pydnet_engine.outputs import COLOUR_TABLE, colorize, colour_index, encode, percentile_range
 
 iio = pytest.importorskip("imageio.v3")
 pytest.importorskip("imageio_ffmpeg")
@@ -339,3 +339,20 @@ def test_npy_and_pfm_keep_nan_and_infinity():
     pfm = encode(d, "pfm", output_bound=None)
     assert pfm.startswith(b"Pf\n2 2\n-1.0\n")
     np.testing.assert_array_equal(np.frombuffer(pfm[-16:], "<f4").reshape(2, 2)[::-1], d)
+
+
+@pytest.mark.parametrize(
+    "value_range, expected",
+    [((-1e308, 1.5e308), 102), ((-1e39, 3e39), 64), ((-3e38, 1e38), 191), ((0.0, 1e300), 0)],
+)
+def test_colorize_range_wider_than_float32(value_range, expected):
+    """A finite range whose width float32 cannot hold used to overflow to an all-black map. The
+    small values sit where 0 does: 0.4, 0.25, 0.75 and 0 of the way up (indices away from a
+    rounding boundary), and the largest float32 values where float64 puts them."""
+    d = np.array([[0.0, 0.1, 0.3, 1.0]], np.float32)
+    np.testing.assert_array_equal(colour_index(d, value_range), np.full((1, 4), expected))
+    big = np.array([3.0e38, -3.0e38], np.float64)
+    lo, hi = value_range
+    index = np.clip(np.floor((big / 2 - lo / 2) / (hi / 2 - lo / 2) * 255 + 0.5), 0, 255)
+    got = colour_index(big.astype(np.float32)[None], value_range)[0]
+    np.testing.assert_array_equal(got, index)

@@ -224,6 +224,20 @@ def test_missing_shard_refused(tf_root: str, tmp_path: Path) -> None:
     _refused(prefix, r"model\.data-00000-of-00001: missing")
 
 
+@pytest.mark.parametrize("kind", ["fifo", "folder"])
+def test_shard_that_is_not_a_file_refused(tf_root: str, tmp_path: Path, kind: str) -> None:
+    """A FIFO or folder in a shard's place is named as such (it was called missing), and the
+    FIFO is not waited on."""
+    prefix = _copy(tf_root, tmp_path)
+    shard = f"{prefix}.data-00000-of-00001"
+    os.remove(shard)
+    if kind == "fifo":
+        os.mkfifo(shard)
+    else:
+        os.mkdir(shard)
+    _refused(prefix, r"model\.data-00000-of-00001: not a regular file")
+
+
 def test_truncated_shard_refused(tf_root: str, tmp_path: Path) -> None:
     prefix = _copy(tf_root, tmp_path)
     shard = Path(f"{prefix}.data-00000-of-00001")

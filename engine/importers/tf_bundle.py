@@ -21,6 +21,7 @@ import codecs
 import math
 import os
 import re
+import stat
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -493,12 +494,21 @@ class TFCheckpoint:
                 needed[entry.shard] = max(needed.get(entry.shard, 0), end)
         for shard, end in sorted(needed.items()):
             path = self.shard_path(shard)
-            if not path.is_file():
+            try:
+                st = path.stat()
+            except OSError:
+                st = None
+            if st is None:
                 raise TFCheckpointError(
                     f"{path}: missing; the checkpoint's data is in {self.num_shards} shard(s) "
                     f"next to {self.index_path.name}, copy them all"
                 )
-            size = path.stat().st_size
+            if not stat.S_ISREG(st.st_mode):
+                raise TFCheckpointError(
+                    f"{path}: not a regular file (a device, FIFO or folder); the checkpoint's "
+                    "data shards must be the files that TensorFlow saved"
+                )
+            size = st.st_size
             if size < end:
                 raise TFCheckpointError(
                     f"{path}: {size} bytes, but the index has tensors up to byte {end}; the file "
@@ -519,8 +529,13 @@ class TFCheckpoint:
             raise TFCheckpointError(f"{name}: a {entry.dtype} tensor, which this reader skips")
         path = self.shard_path(entry.shard)
         try:
-            with open(path, "rb") as f:
-                available = os.fstat(f.fileno()).st_size
+            # non-blocking: a FIFO swapped in since _check_shards is refused, not waited on
+            flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0)
+            with open(os.open(path, flags | getattr(os, "O_BINARY", 0)), "rb") as f:
+                st = os.fstat(f.fileno())
+                if not stat.S_ISREG(st.st_mode):
+                    raise TFCheckpointError(f"{path}: not a regular file; cannot read {name}")
+                available = st.st_size
                 if entry.offset + entry.size > available:  # checked before allocating
                     raise TFCheckpointError(
                         f"{path}: {available} bytes, but {name} is at bytes {entry.offset} to "
