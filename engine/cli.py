@@ -52,6 +52,8 @@ examples:
     python -m pydnet_engine /shared/photos/ -o /shared/depths/ --ray auto --skip-existing
   a sample photograph, with the time of every pyramid level:
     python -m pydnet_engine --sample -o depth.png --timing
+  the authors' trained models (real depth; each downloaded once, then --model NAME):
+    python -m pydnet_engine download --list
 
 Formats: png (colour map), png16 (value * disparity_scale from the PNG's text = disparity),
 npy, pfm, mp4 (videos). Videos and cameras need pip install 'pydnet-engine[video]'; the
@@ -360,6 +362,11 @@ def _run_ray(args: argparse.Namespace, jobs: Any, options: Any, progress: Any) -
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["download"]:  # pydnet-depth download, as python -m pydnet_engine download
+        from .pretrained import main as download_main
+
+        return download_main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     _check(parser, args)

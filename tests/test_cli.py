@@ -106,3 +106,18 @@ def test_atomic_writer_gives_the_permissions_of_open(tmp_path):
     assert path.read_bytes() == b"second"
     assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask
     assert [p.name for p in tmp_path.iterdir()] == ["file.bin"]
+
+
+def test_download_is_a_subcommand_of_the_installed_command(capsys, tmp_path, monkeypatch):
+    """pydnet-depth (cli.main) took "download" for an input path; it is the same subcommand as
+    under python -m pydnet_engine, and --list needs no network."""
+    from pydnet_engine.pretrained import MODELS
+
+    monkeypatch.setenv("PYDNET_CACHE", str(tmp_path))
+    assert main(["download", "--list"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    listed = [line.split(":")[0] for line in lines if not line.startswith(" ")]
+    assert listed == list(MODELS)
+    with pytest.raises(SystemExit) as exit_:
+        main(["download", "--list", "--bogus"])
+    assert exit_.value.code == 2

@@ -369,8 +369,9 @@ def _run_c(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
-    build = args.work or "build/fuzz"
-    command = ["make", "-C", str(ROOT / "csrc"), f"BUILD={build}", C_TARGETS[args.target]]
+    # FUZZ_DIR, not BUILD: the binaries, corpus and findings go to the working folder itself
+    work = Path(args.work or ROOT / "csrc" / "build" / "fuzz").resolve()
+    command = ["make", "-C", str(ROOT / "csrc"), f"FUZZ_DIR={work}", C_TARGETS[args.target]]
     if args.runs is None and args.seconds is None:
         args.seconds = DEFAULT_SECONDS
     command.append(f"FUZZ_SECONDS={args.seconds or 0}")

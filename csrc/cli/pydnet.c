@@ -82,8 +82,9 @@ static void usage(FILE *out) {
             "(disparity * width).\n"
             "\n"
             "Exit status: 0 done; 1 the weights could not be loaded, inference failed or the\n"
-            "output could not be written; 2 a bad command line or an unreadable or unsupported\n"
-            "input image.\n");
+            "output could not be written; 2 a bad command line (also an option that the model or\n"
+            "this CPU cannot take: --isa, --plan, --level) or an unreadable or unsupported input\n"
+            "image.\n");
 }
 
 static int fail(int code, const char *format, ...)
