@@ -133,6 +133,56 @@ def test_float64_overflow_is_non_finite(state_dict: OrderedDict) -> None:
     _refused(sd, "L2.upsampler.bias: 1 NaN or infinite")
 
 
+@pytest.mark.filterwarnings("ignore:Sparse CSR tensor support is in beta")
+def test_sparse_tensor_accepted_and_bad_indices_refused(state_dict: OrderedDict) -> None:
+    """A sparse COO tensor is its dense values; one whose index is out of range (which
+    torch.load does not check) used to be written out of bounds by to_dense(), a segfault."""
+    sd = dict(state_dict)
+    sd["pyramid.conv1a.weight"] = state_dict["pyramid.conv1a.weight"].to_sparse()
+    _assert_same(state_dict_to_tensors(sd), state_dict)
+    bad = torch.sparse_coo_tensor(
+        torch.tensor([[10**12], [0], [0], [0]]), torch.tensor([1.0]), (16, 3, 3, 3),
+        check_invariants=False,
+    )  # fmt: skip
+    sd["pyramid.conv1a.weight"] = bad
+    _refused(sd, "pyramid.conv1a.weight: a sparse tensor with invalid indices")
+    sd["pyramid.conv1a.weight"] = state_dict["pyramid.conv1a.weight"].to_sparse_csr()
+    _refused(sd, "pyramid.conv1a.weight: a torch.sparse_csr tensor; save dense tensors")
+
+
+@pytest.mark.filterwarnings("ignore:The PyTorch API of nested tensors")
+def test_tensors_without_values_refused(state_dict: OrderedDict) -> None:
+    """A meta tensor and a nested tensor raised NotImplementedError and RuntimeError."""
+    sd = dict(state_dict)
+    sd["pyramid.conv1a.weight"] = torch.empty(16, 3, 3, 3, device="meta")
+    sd["pyramid.conv1a.bias"] = torch.nested.nested_tensor([torch.zeros(8), torch.zeros(8)])
+    _refused(sd, "conv1a.weight: a meta tensor, which holds no values", "conv1a.bias: a nested")
+    from pydnet_engine.importers.torch import descriptor_for_state_dict
+
+    assert descriptor_for_state_dict(sd) == Descriptor()
+
+
+def test_expanded_tensors_of_a_huge_model_refused_before_reading() -> None:
+    """Expanded tensors of a few bytes stood for 1.8 GiB of float32 weights, which the
+    converter materialised (5.8 GB RSS) and wrote for the loader to refuse."""
+    from pydnet_engine.importers.torch import descriptor_for_state_dict
+
+    desc = Descriptor(
+        num_levels=2, encoder_channels=(2048, 2048), decoder_channels=(2048,) * 4,
+        upsampler_channels=2048,
+    )  # fmt: skip
+    sd = {n: torch.zeros(1).expand(*shape) for n, shape in expected_shapes(desc).items()}
+    assert descriptor_for_state_dict(sd) == desc
+    with pytest.raises(CheckpointError, match=r"1\.\d GiB of float32 weights, more than"):
+        state_dict_to_tensors(sd, desc)
+
+
+def test_unexpected_tensors_are_never_read(state_dict: OrderedDict) -> None:
+    """Only the tensors the network has are converted: an unexpected meta tensor is named."""
+    state_dict["extra"] = torch.empty(10**12, device="meta")
+    _refused(state_dict, "unexpected tensors (1): extra")
+
+
 def test_not_a_state_dict() -> None:
     _refused(PyDNet(), "the checkpoint is a PyDNet", "model.state_dict()")
     _refused([1, 2], "the checkpoint is a list")

@@ -6,6 +6,7 @@ import torch.
 
 from __future__ import annotations
 
+import math
 import os
 import pickle
 import re
@@ -16,7 +17,14 @@ from typing import Any
 import numpy as np
 
 from ..errors import CheckpointError, InvalidInputError, import_optional
-from ..weights import Descriptor, expected_shapes, inspect_tensors
+from ..weights import (
+    MAX_FILE_SIZE,
+    Descriptor,
+    _fmt_shape,
+    describe_architecture,
+    expected_shapes,
+    inspect_tensors,
+)
 from .common import ConversionSummary, one_line, refusal, write_converted
 
 __all__ = [
@@ -76,26 +84,62 @@ def state_dict_to_tensors(obj: object, desc: Descriptor | None = None) -> dict[s
     torch = _import_torch()
     desc = Descriptor() if desc is None else desc
     state, where = _unwrap(obj)
+    expected = expected_shapes(desc)
+    size = sum(math.prod(shape) for shape in expected.values()) * 4
+    if size > MAX_FILE_SIZE:
+        raise CheckpointError(
+            f"{where}: {describe_architecture(desc)} has {size / 2**30:.1f} GiB of float32 "
+            "weights, more than a weights file holds (1 GiB); is this a PyD-Net?"
+        )
     own_problems: dict[str, str] = {}
+    unexpected: list[str] = []
     arrays: dict[str, object] = {}
     for name, value in state.items():
-        if not isinstance(value, torch.Tensor):
-            own_problems[name] = f"expected a tensor, got {type(value).__name__}"
-        elif not value.is_floating_point():
-            own_problems[name] = f"expected a floating-point tensor, got {value.dtype}"
-        else:
-            if value.layout != torch.strided:
-                value = value.to_dense()
-            # float64 holds every float dtype exactly; values too large for float32 show as inf.
-            arrays[name] = value.detach().to(device="cpu", dtype=torch.float64).numpy()
+        if name not in expected:
+            unexpected.append(str(name))  # never read: its size is no concern of ours
+            continue
+        problem = _tensor_problem(torch, value, expected[name])
+        if problem is not None:
+            own_problems[name] = problem
+            continue
+        if value.layout == torch.sparse_coo:
+            # rebuilt with the invariants checked: to_dense() of an index out of range (which
+            # torch.load does not check) writes out of bounds
+            try:
+                value = torch.sparse_coo_tensor(
+                    value._indices(), value._values(), value.shape, check_invariants=True
+                )
+            except RuntimeError as exc:
+                own_problems[name] = f"a sparse tensor with invalid indices ({one_line(exc, 200)})"
+                continue
+            value = value.to_dense()
+        # float64 holds every float dtype exactly; values too large for float32 show as inf.
+        arrays[name] = value.detach().to(device="cpu", dtype=torch.float64).numpy()
     report = inspect_tensors(arrays, desc)
     report.missing = [n for n in report.missing if n not in own_problems]
-    expected = expected_shapes(desc)
-    report.unexpected += [n for n in own_problems if n not in expected]
+    report.unexpected += unexpected
     report.problems.update(own_problems)
     if report.ok:
         return report.arrays
     raise CheckpointError(refusal(where, "state_dict", desc, report.lines()))
+
+
+def _tensor_problem(torch: Any, value: object, shape: tuple[int, ...]) -> str | None:
+    """What keeps ``value`` from being the tensor of that shape, read without materialising it
+    (an expanded tensor of a few bytes can stand for gigabytes), or None."""
+    if not isinstance(value, torch.Tensor):
+        return f"expected a tensor, got {type(value).__name__}"
+    if value.is_nested:
+        return "a nested tensor; save plain tensors (model.state_dict())"
+    if value.is_meta:
+        return "a meta tensor, which holds no values; save the state_dict of a loaded model"
+    if not value.is_floating_point():
+        return f"expected a floating-point tensor, got {value.dtype}"
+    if tuple(value.shape) != shape:
+        return f"got {_fmt_shape(tuple(value.shape))} expected {_fmt_shape(shape)}"
+    if value.layout not in (torch.strided, torch.sparse_coo):
+        return f"a {value.layout} tensor; save dense tensors (tensor.to_dense())"
+    return None
 
 
 def load_checkpoint(path: str | os.PathLike[str]) -> object:
@@ -157,7 +201,11 @@ def descriptor_for_state_dict(
     does not fit."""
     torch = _import_torch()
     state, _ = _unwrap(obj)
-    shapes = {k: tuple(v.shape) for k, v in state.items() if isinstance(v, torch.Tensor)}
+    shapes = {  # a nested tensor has no shape; state_dict_to_tensors names it
+        k: tuple(v.shape)
+        for k, v in state.items()
+        if isinstance(v, torch.Tensor) and not v.is_nested
+    }
     default = Descriptor()
     levels = 0
     while len(shapes.get(f"pyramid.conv{levels + 1}a.weight", ())) == 4:
