@@ -62,7 +62,18 @@ def output_target(path: str | os.PathLike[str]) -> tuple[Path, os.stat_result | 
     """The regular file that an output written to ``path`` goes to (``path``, or the target of
     the symbolic links there) and its status, None for a new file. Raises OSError, with the
     errno that says why, for a folder (EISDIR), anything else that is not a regular file, a
-    link to nothing, or a folder that does not exist (ENOENT)."""
+    link to nothing, a folder that does not exist (ENOENT), or a path that ends in a separator
+    (ENOTDIR)."""
+    text = os.fspath(path)
+    if text.endswith(tuple(sep for sep in (os.sep, os.altsep) if sep)):
+        # Path() and realpath() drop the separator: "weights.bin/" would replace weights.bin
+        if os.path.isdir(text):
+            raise IsADirectoryError(errno.EISDIR, os.strerror(errno.EISDIR), text)
+        raise NotADirectoryError(
+            errno.ENOTDIR,
+            "ends with a path separator, which names a folder: give a file name without it",
+            text,
+        )
     given = Path(path)
     target = Path(os.path.realpath(given))
     try:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import threading
 
 import numpy as np
 import pytest
@@ -104,3 +105,13 @@ def tflite_forms(tmp_path_factory: pytest.TempPathFactory):
 
     weights = tflite_models.random_weights(seed=0)
     return weights, tflite_models.write_forms(tmp_path_factory.mktemp("tflite"), weights)
+
+
+def returns_soon(call, seconds: float = 30.0):
+    """call(), run in a thread so that a call that blocks fails the test instead of hanging it."""
+    result = []
+    thread = threading.Thread(target=lambda: result.append(call()), daemon=True)
+    thread.start()
+    thread.join(seconds)
+    assert not thread.is_alive(), f"still blocked after {seconds} s"
+    return result[0]

@@ -15,7 +15,7 @@ import pytest
 
 from conftest import SMALL
 from pydnet_engine import PyDNetError
-from pydnet_engine.files import overwritten_source
+from pydnet_engine.files import overwritten_source, write_atomically
 from pydnet_engine.importers import common
 from pydnet_engine.outputs import OutputError
 from pydnet_engine.weights import encode_weights, random_state, read_weights
@@ -80,6 +80,7 @@ def test_every_importer_names_its_sources(tmp_path, monkeypatch):
 
     result = (SMALL, tensors(), [])
     monkeypatch.setattr(onnx, "onnx_to_weights", lambda *a, **k: result)
+    monkeypatch.setattr(onnx, "_external_data_files", lambda path: [])  # no real ONNX file
     monkeypatch.setattr(tflite, "tflite_to_weights", lambda *a, **k: result)
     monkeypatch.setattr(tensorflow, "tf_checkpoint_to_tensors", lambda *a, **k: result)
     for name in ("m.onnx", "m.tflite", "ck.index", "ck.data-00000-of-00001"):
@@ -150,3 +151,38 @@ def test_onnx_export_onto_its_weights(tmp_path, how):
     assert weights.read_bytes() == before and names(tmp_path) == listed
     export_onnx(weights, tmp_path / "m.onnx")
     assert (tmp_path / "m.onnx").stat().st_size > 0
+
+
+def test_external_data_of_an_onnx_model_is_not_an_output(tmp_path):
+    """An ONNX model's external data file is an input: converting onto it replaced the weights
+    (and the next conversion failed with a baffling message)."""
+    onnx = pytest.importorskip("onnx")
+    from pydnet_engine.exporters.onnx import weights_to_onnx, write_onnx
+    from pydnet_engine.importers.onnx import convert_onnx
+
+    write_onnx(weights_to_onnx(SMALL, tensors(), level=1), tmp_path / "m0.onnx")
+    onnx.save(
+        onnx.load(str(tmp_path / "m0.onnx")), str(tmp_path / "m.onnx"),
+        save_as_external_data=True, location="m.data", size_threshold=0,
+    )  # fmt: skip
+    data = (tmp_path / "m.data").read_bytes()
+    with pytest.raises(OutputError, match="is the input"):
+        convert_onnx(tmp_path / "m.onnx", tmp_path / "m.data")
+    assert (tmp_path / "m.data").read_bytes() == data
+    convert_onnx(tmp_path / "m.onnx", tmp_path / "ok.bin")
+    got = read_weights(tmp_path / "ok.bin")[1]
+    assert all(np.array_equal(got[name], value) for name, value in tensors().items())
+
+
+@pytest.mark.parametrize("existing", [True, False])
+def test_output_path_ending_in_a_separator_is_refused_unwritten(tmp_path, existing):
+    """ "weights.bin/" was written as weights.bin (Path drops the slash), then reported as a
+    failure."""
+    target = tmp_path / "exist.bin"
+    if existing:
+        target.write_bytes(b"keep")
+    with pytest.raises(OSError, match="ends with a path separator"):
+        write_atomically(f"{target}/", b"new")
+    assert (target.read_bytes() == b"keep") if existing else not target.exists()
+    with pytest.raises(IsADirectoryError):
+        write_atomically(f"{tmp_path}/", b"new")

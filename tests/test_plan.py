@@ -9,13 +9,12 @@ import re
 import subprocess
 import sys
 import textwrap
-import threading
 
 import numpy as np
 import pytest
 
 import pydnet_engine
-from conftest import SMALL, model_bytes, random_input
+from conftest import SMALL, model_bytes, random_input, returns_soon
 from pydnet_engine import plans
 from pydnet_engine._pydnet import ffi, lib
 from pydnet_engine.weights import encode_weights, random_state
@@ -442,16 +441,6 @@ def test_load_measure_refuses_bad_input_before_measuring(tmp_path, monkeypatch):
         pydnet_engine.load_bytes(small_bytes(), threads=-1, plan="measure")
     with pytest.raises(pydnet_engine.WeightsIOError, match="cannot read weights file"):
         pydnet_engine.load(tmp_path / "missing.bin", plan="measure")
-
-
-def returns_soon(call, seconds: float = 30.0):
-    """call(), run in a thread so that a call that blocks fails the test instead of hanging it."""
-    result = []
-    thread = threading.Thread(target=lambda: result.append(call()), daemon=True)
-    thread.start()
-    thread.join(seconds)
-    assert not thread.is_alive(), f"still blocked after {seconds} s"
-    return result[0]
 
 
 @pytest.mark.parametrize(

@@ -19,8 +19,9 @@ import numpy as np
 import pytest
 
 import pydnet_engine
-from conftest import PYDNET2
+from conftest import PYDNET2, returns_soon
 from pydnet_engine import CheckpointError, TFCheckpointError
+from pydnet_engine.errors import OutputError
 from pydnet_engine.importers.tensorflow import (
     convert_tf_checkpoint,
     plan_tf_checkpoint,
@@ -236,6 +237,41 @@ def test_shard_that_is_not_a_file_refused(tf_root: str, tmp_path: Path, kind: st
     else:
         os.mkdir(shard)
     _refused(prefix, r"model\.data-00000-of-00001: not a regular file")
+
+
+@pytest.mark.parametrize("kind", ["fifo", "zeros"])
+def test_state_file_that_is_not_a_file_is_passed_over(
+    tf_root: str, tmp_path: Path, kind: str
+) -> None:
+    """A FIFO as the folder's checkpoint state file hung the converter; /dev/zero was read
+    until memory ran out. Neither is a state file: the folder's one index is the checkpoint."""
+    prefix = _copy(tf_root, tmp_path)
+    state = tmp_path / "checkpoint"
+    if kind == "fifo":
+        os.mkfifo(state)
+    else:
+        state.symlink_to("/dev/zero")
+    assert returns_soon(lambda: resolve_prefix(tmp_path)) == prefix
+    out = tmp_path / "out.bin"
+    returns_soon(lambda: convert_tf_checkpoint(tmp_path, out))
+    assert read_weights(out)[0].num_levels == 6
+
+
+def test_oversized_index_refused_unread(tf_root: str, tmp_path: Path) -> None:
+    """An index is read whole: a huge one is refused by its size (it was read into memory)."""
+    prefix = _copy(tf_root, tmp_path)
+    os.truncate(f"{prefix}.index", 300 << 20)  # sparse: no disk used
+    _refused(prefix, r"model\.index: larger than 256 MiB")
+
+
+def test_state_file_is_not_an_output(tf_root: str, tmp_path: Path) -> None:
+    """The state file that named the prefix is an input too: writing over it is refused."""
+    _copy(tf_root, tmp_path)
+    state = tmp_path / "checkpoint"
+    state.write_text('model_checkpoint_path: "model"\n')
+    with pytest.raises(OutputError, match="is the input"):
+        convert_tf_checkpoint(tmp_path, state)
+    assert state.read_text() == 'model_checkpoint_path: "model"\n'
 
 
 def test_truncated_shard_refused(tf_root: str, tmp_path: Path) -> None:

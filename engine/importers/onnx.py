@@ -385,5 +385,20 @@ def convert_onnx(
     """Converts a PyD-Net ONNX graph to a weights.bin file (written atomically); see
     ``onnx_to_weights`` for what is accepted."""
     desc, tensors, notes = onnx_to_weights(path, input_size=input_size, untrained=untrained)
-    sources = [path] if isinstance(path, (str, os.PathLike)) else []  # not a ModelProto
+    sources = []  # none for a ModelProto
+    if isinstance(path, (str, os.PathLike)):
+        sources = [Path(path), *_external_data_files(Path(path))]
     return write_converted(output, desc, tensors, [f"ONNX model {path}", *notes], sources)
+
+
+def _external_data_files(path: Path) -> list[Path]:
+    """The files holding the external data of the ONNX file at ``path`` (read before, so known
+    to be sound): inputs too, which the output must not replace."""
+    from onnx.external_data_helper import ExternalDataInfo, uses_external_data
+
+    model = _import_onnx().load(str(path), load_external_data=False)
+    return [
+        path.parent / ExternalDataInfo(t).location
+        for t in _model_tensors(model)
+        if uses_external_data(t)
+    ]

@@ -278,4 +278,6 @@ def convert_tf_checkpoint(
     )
     prefix = resolve_prefix(checkpoint)
     files = [Path(f"{prefix}.index"), *prefix.parent.glob(glob.escape(prefix.name) + ".data-*")]
+    # and the state files that may have named the prefix: a folder's, and the prefix's own
+    files += [Path(checkpoint) / "checkpoint", prefix.parent / "checkpoint"]
     return write_converted(output, desc, tensors, notes, files)

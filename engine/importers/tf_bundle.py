@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import TFCheckpointError
+from ..files import FileTooLargeError, NotRegularFileError, read_regular_file
 
 __all__ = ["BundleEntry", "TFCheckpoint", "crc32c", "resolve_prefix"]
 
@@ -40,6 +41,10 @@ _U64 = (1 << 64) - 1
 # Limits on a tensor's shape, far above any model's, so that the sizes stay exact integers that
 # numpy can reshape to.
 _MAX_RANK = 32
+# Read in full, so bounded: an index lists a few hundred tensors (kilobytes), a state file a
+# few paths.
+_MAX_INDEX_FILE = 256 << 20
+_MAX_STATE_FILE = 1 << 20
 _MAX_ELEMENTS = 1 << 48
 # TensorFlow's tensor-bundle version (core/public/version.h: kTensorBundleVersion = 1).
 _BUNDLE_VERSION = 1
@@ -303,8 +308,8 @@ def _state_file_prefix(directory: Path) -> Path | None:
     """The latest checkpoint named by TensorFlow's ``checkpoint`` state file (a text-format
     CheckpointState proto) in ``directory``, or None if there is none or it cannot be read."""
     state = directory / "checkpoint"
-    try:
-        text = state.read_bytes()
+    try:  # a FIFO or /dev/zero there is no state file (it was waited on, or read forever)
+        text = read_regular_file(state, _MAX_STATE_FILE)
     except OSError:
         return None
     match = re.search(rb'^model_checkpoint_path:\s*"((?:[^"\\]|\\.)*)"', text, re.M)
@@ -330,13 +335,23 @@ class TFCheckpoint:
     def __init__(self, path: str | os.PathLike[str], *, check_shards: bool = True) -> None:
         self.prefix = resolve_prefix(path)
         self.index_path = Path(f"{self.prefix}.index")
-        if not self.index_path.is_file():
+        try:
+            data = read_regular_file(self.index_path, _MAX_INDEX_FILE)
+        except FileNotFoundError:
             raise TFCheckpointError(
                 f"{self.index_path}: no such file; a TensorFlow checkpoint PREFIX is the files "
                 "PREFIX.index and PREFIX.data-00000-of-00001 (pass PREFIX)"
-            )
-        try:
-            data = self.index_path.read_bytes()
+            ) from None
+        except NotRegularFileError:
+            raise TFCheckpointError(
+                f"{self.index_path}: not a regular file (a device, FIFO or folder); pass the "
+                "prefix of the checkpoint files that TensorFlow saved"
+            ) from None
+        except FileTooLargeError:
+            raise TFCheckpointError(
+                f"{self.index_path}: larger than {_MAX_INDEX_FILE >> 20} MiB, which no PyD-Net "
+                "checkpoint's index is (a few kilobytes); is it the .index file?"
+            ) from None
         except OSError as exc:
             raise TFCheckpointError(
                 f"{self.index_path}: cannot read it ({exc.strerror or exc})"
