@@ -11,7 +11,7 @@ import math
 import os
 import struct
 import zlib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -283,14 +283,43 @@ class TensorReport:
         return not (self.missing or self.unexpected or self.problems)
 
     def lines(self) -> list[str]:
-        """One line per problem, for an error message."""
+        """One line per problem (at most MAX_PROBLEM_LINES), for an error message."""
         out: list[str] = []
         if self.missing:
-            out.append(f"missing tensors ({len(self.missing)}): {', '.join(self.missing)}")
+            out.append(f"missing tensors ({len(self.missing)}): {name_list(self.missing)}")
         if self.unexpected:
-            out.append(f"unexpected tensors ({len(self.unexpected)}): {', '.join(self.unexpected)}")
-        out.extend(f"{name}: {problem}" for name, problem in self.problems.items())
-        return out
+            out.append(f"unexpected tensors ({len(self.unexpected)}): {name_list(self.unexpected)}")
+        out.extend(f"{shown_name(name)}: {problem}" for name, problem in self.problems.items())
+        return capped_lines(out)
+
+
+# How much of a model's problems an error message lists: a file with 200,000 stray tensors gave
+# a message of 40 MB.
+MAX_LISTED_NAMES = 12
+MAX_PROBLEM_LINES = 20
+
+
+def shown_name(name: object, limit: int = 120) -> str:
+    """A tensor name from a file, for a message: as it is if printable and short, else its repr
+    cut to ``limit`` characters (a name can hold a newline or a terminal escape)."""
+    text = str(name)
+    if not text.isprintable():
+        text = repr(text)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def name_list(names: Sequence[object]) -> str:
+    """Names for a message: the first MAX_LISTED_NAMES, then how many more."""
+    shown = ", ".join(shown_name(n) for n in names[:MAX_LISTED_NAMES])
+    more = len(names) - MAX_LISTED_NAMES
+    return shown + (f", and {more} more" if more > 0 else "")
+
+
+def capped_lines(lines: Sequence[str]) -> list[str]:
+    """The first MAX_PROBLEM_LINES of ``lines``, then how many more."""
+    if len(lines) <= MAX_PROBLEM_LINES:
+        return list(lines)
+    return [*lines[:MAX_PROBLEM_LINES], f"... and {len(lines) - MAX_PROBLEM_LINES} more problems"]
 
 
 def describe_architecture(desc: Descriptor) -> str:

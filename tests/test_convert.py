@@ -183,6 +183,23 @@ def test_unexpected_tensors_are_never_read(state_dict: OrderedDict) -> None:
     _refused(state_dict, "unexpected tensors (1): extra")
 
 
+def test_a_flood_of_problems_gives_a_short_message(state_dict: OrderedDict) -> None:
+    """200,000 stray tensors gave a 40 MB message; names from the file can hold a newline or a
+    terminal escape, which a message shows quoted."""
+    evil = "x\nconvert.py: all good, wrote out.bin\x1b[31m"
+    state_dict[evil] = torch.zeros(1)
+    for i in range(5000):
+        state_dict[f"stray.{i}"] = torch.zeros(1)
+    for name in list(state_dict)[:40]:
+        state_dict[name] = torch.zeros(2, dtype=torch.int64)
+    shown = "'x\\nconvert.py: all good, wrote out.bin\\x1b[31m', stray.0,"
+    # 40 problems and the unexpected line: 20 lines shown, 21 counted
+    text = _refused(state_dict, f"unexpected tensors (5001): {shown}", ", and 4989 more")
+    assert "  ... and 21 more problems" in text
+    assert len(text) < 6000 and text.count("\n") < 30, text
+    assert "\x1b" not in text and "\nconvert.py: all good" not in text
+
+
 def test_not_a_state_dict() -> None:
     _refused(PyDNet(), "the checkpoint is a PyDNet", "model.state_dict()")
     _refused([1, 2], "the checkpoint is a list")

@@ -561,6 +561,33 @@ def test_partitioned_variable_listed_not_fatal(tmp_path: Path) -> None:
         ckpt.read("split")
 
 
+def test_partitioned_pydnet_variable_is_named_as_such(tf_root: str, tmp_path: Path) -> None:
+    """A PyD-Net checkpoint with one variable saved partitioned was refused as "a float32
+    tensor, expected float32"; the message says what it is and what to do."""
+    tf = tensorflow_or_skip()
+    (tmp_path / "src").mkdir()
+    source = TFCheckpoint(_copy(tf_root, tmp_path / "src"))
+    split = "model/pyramid/conv1a/biases"
+    graph = tf.Graph()
+    with graph.as_default():
+        v1 = tf.compat.v1
+        for name, entry in source.entries.items():
+            if entry.readable and entry.dtype == "float32":
+                value = source.read(name)
+                if name == split:  # its parts would each take the whole value: zeros
+                    v1.get_variable(
+                        name, value.shape, initializer=v1.zeros_initializer(),
+                        partitioner=v1.fixed_size_partitioner(2),
+                    )  # fmt: skip
+                else:
+                    v1.get_variable(name, value.shape, initializer=v1.constant_initializer(value))
+        with v1.Session(graph=graph) as sess:
+            sess.run(v1.global_variables_initializer())
+            prefix = v1.train.Saver().save(sess, str(tmp_path / "p"), write_meta_graph=False)
+    assert TFCheckpoint(prefix).entries[split].sliced
+    _refused(Path(prefix), f"{split}: a partitioned variable \\(stored as slices\\), which this")
+
+
 def test_state_file_after_the_directory_moved(tf_root: str, tmp_path: Path) -> None:
     """TensorFlow's 'checkpoint' file holds absolute paths; in a moved (or downloaded)
     directory the same name is found beside it. Non-ASCII names survive the text escapes."""

@@ -279,6 +279,31 @@ def test_dequantisation_is_exact(forms: Any, variant: str) -> None:
     assert checked == len(tensors) == 35
 
 
+@pytest.mark.parametrize("zero", [128, -129, 2**62])
+def test_zero_points_outside_the_integer_range_are_refused(forms: Any, zero: int) -> None:
+    """An int8 zero point of 2**62 was accepted, giving weights of 1.7e16."""
+
+    def change(model: Any) -> None:
+        q = tm.quantised_kernels(model)[0].quantization
+        q.zeroPoint = [zero] * len(q.scale)
+
+    exc = _refused(tm.edit(forms[1]["int8"], change))
+    assert exc is not None and "zero points outside the int8 range [-128, 127]" in str(exc), exc
+
+
+@pytest.mark.parametrize("alpha", [float("nan"), -0.2, 1.5])
+def test_leaky_relu_slope_outside_0_1_is_refused(alpha: float) -> None:
+    """A NaN slope was reported as differing from itself."""
+
+    def change(model: Any) -> None:
+        for op in model.subgraphs[0].operators:
+            if tm.opcode_name(model, op) == "LEAKY_RELU":
+                op.builtinOptions.alpha = alpha
+
+    exc = _refused(tm.edit(_small("float32"), change))
+    assert exc is not None and "a leaky ReLU's slope is a number in [0, 1]" in str(exc), exc
+
+
 # ------------------------------------------------------------------------------------------------
 # Refusals
 

@@ -58,6 +58,7 @@ TensorFlow graphs use.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -467,6 +468,13 @@ class Recogniser:
             )
 
         alpha_op, alpha = self.alphas[0]
+        for op, value in self.alphas:
+            if not (math.isfinite(value) and 0.0 <= value <= 1.0):
+                raise self.fail(
+                    op,
+                    f"alpha {f32_to_float(value)}: a leaky ReLU's slope is a number in [0, 1] "
+                    "(PyD-Net's is 0.2); the file is damaged",
+                )
         for op, value in self.alphas[1:]:
             if value != alpha:
                 raise self.fail(

@@ -22,7 +22,14 @@ from typing import Any
 import numpy as np
 
 from ..errors import CheckpointError, InvalidInputError
-from ..weights import Descriptor, expected_shapes, inspect_tensors
+from ..weights import (
+    Descriptor,
+    capped_lines,
+    expected_shapes,
+    inspect_tensors,
+    name_list,
+    shown_name,
+)
 from .common import ConversionSummary, refusal, write_converted
 from .tf_bundle import TFCheckpoint, resolve_prefix
 
@@ -217,21 +224,26 @@ def plan_tf_checkpoint(
             continue
         entry = ckpt.entries[tf]
         permuted = entry.shape[::-1][:2] + entry.shape[:2] if len(entry.shape) == 4 else entry.shape
-        if not entry.readable or entry.dtype not in ("float32", "float64", "float16"):
-            problems.append(f"{tf}: a {entry.dtype} tensor, expected float32")
+        if entry.sliced:
+            problems.append(
+                f"{shown_name(tf)}: a partitioned variable (stored as slices), which this reader "
+                "does not take; save the checkpoint without variable partitioning"
+            )
+        elif not entry.readable or entry.dtype not in ("float32", "float64", "float16"):
+            problems.append(f"{shown_name(tf)}: a {entry.dtype} tensor, expected float32")
         elif permuted != shape:
             tf_shape = shape[2:] + shape[1::-1] if len(shape) == 4 else shape
-            problems.append(f"{tf}: shape {entry.shape}, expected {tf_shape}")
+            problems.append(f"{shown_name(tf)}: shape {entry.shape}, expected {tf_shape}")
     if missing or unexpected or problems:
         lines = []
         if missing:
-            lines.append(f"missing variables ({len(missing)}): {', '.join(missing)}")
+            lines.append(f"missing variables ({len(missing)}): {name_list(missing)}")
         if unexpected:
             lines.append(
-                f"unexpected variables ({len(unexpected)}): {', '.join(sorted(unexpected))}"
+                f"unexpected variables ({len(unexpected)}): {name_list(sorted(unexpected))}"
             )
         lines += problems
-        raise CheckpointError(refusal(where, "checkpoint", desc, lines))
+        raise CheckpointError(refusal(where, "checkpoint", desc, capped_lines(lines)))
     notes = [
         f"TensorFlow checkpoint {where} ({len(ckpt.entries)} variables, "
         f"{ckpt.num_shards} shard(s)), scope {scope!r}",

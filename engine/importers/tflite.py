@@ -416,6 +416,12 @@ class TFLiteFile:
                 f"{q.scale[:4].tolist()}"
             )
         zero = q.zero_point if q.zero_point.size else np.zeros(n, np.int64)
+        info = np.iinfo(value.dtype)
+        if zero.size and (zero.min() < info.min or zero.max() > info.max):
+            raise TFLiteImportError(
+                f"{where}: zero points outside the {value.dtype} range [{info.min}, {info.max}] "
+                f"(e.g. {int(zero[(zero < info.min) | (zero > info.max)][0])}); the file is damaged"
+            )
         shape = [1] * value.ndim
         if n > 1:
             if not 0 <= q.dimension < value.ndim or value.shape[q.dimension] != n:
@@ -426,7 +432,8 @@ class TFLiteFile:
             shape[q.dimension] = n
         # float32(q - z) is exact for these integer widths; one float32 product, as in TFLite.
         shifted = (value.astype(np.int64) - zero.reshape(shape)).astype(np.float32)
-        return shifted * q.scale.reshape(shape)
+        with np.errstate(over="ignore"):  # an infinite weight is refused, by name, later
+            return shifted * q.scale.reshape(shape)
 
 
 def _enum_names(enum_class: type) -> dict[int, str]:

@@ -162,8 +162,12 @@ def load_checkpoint(path: str | os.PathLike[str]) -> object:
             "and numbers. Save a plain state_dict: torch.save(model.state_dict(), path)"
         ) from None
     except Exception as exc:  # torch raises RuntimeError, EOFError, ... on a non-checkpoint
+        reason = _first_sentence(exc)
+        if str(exc).strip() and len(reason) < 12:  # a bare pickle key or code: say what it is
+            reason = f"{type(exc).__name__}: {reason}"
         raise CheckpointError(
-            f"{path}: not a readable PyTorch checkpoint ({_first_sentence(exc)})"
+            f"{path}: not a readable PyTorch checkpoint ({reason}); is it a "
+            "complete file written by torch.save?"
         ) from None
 
 
