@@ -1,6 +1,7 @@
 /* forward.c: the forward pass, the plan's steps one after the other, each on the model's threads,
  * and the infer entry points. The hot path allocates nothing: a workspace grows only when it is
  * too small. */
+#include <stdint.h> /* PTRDIFF_MAX, UINTPTR_MAX */
 #include <string.h>
 
 #include "../common/aligned_alloc.h"
@@ -312,6 +313,17 @@ static pydnet_status check_frame(const pydnet_frame *f, pydnet_error *error) {
                              "row_stride %lld: it must be 0 or at least %lld bytes (width x 3 x "
                              "%zu), a multiple of %zu",
                              (long long)f->row_stride, (long long)row_bytes, element, element);
+    }
+    /* The rows' extent must fit a pointer difference and not wrap past the end of memory: no
+     * buffer has such a stride, and the row pointers made from it overflowed (reading at random). */
+    const uint64_t stride = f->row_stride != 0 ? (uint64_t)f->row_stride : (uint64_t)row_bytes;
+    const uint64_t before_last = (uint64_t)f->height - 1, room = (uint64_t)PTRDIFF_MAX - row_bytes;
+    if ((before_last > 0 && stride > room / before_last) ||
+        (uint64_t)(uintptr_t)f->data > (uint64_t)UINTPTR_MAX - (before_last * stride + row_bytes)) {
+        return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                             "row_stride %lld: %d rows of it reach past the address space; pass "
+                             "the buffer's row stride",
+                             (long long)f->row_stride, (int)f->height);
     }
     if (f->format == PYDNET_FORMAT_RGB_F32) {
         const int64_t rs = frame_row_elements(f);

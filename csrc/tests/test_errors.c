@@ -752,6 +752,10 @@ static void test_frame_arguments(void) {
         {"negative row stride", {rgb, h, w, -(int64_t)w * 3, PYDNET_FORMAT_RGB_U8}, "stride"},
         {"f32 row stride too small", {f32, h, w, (int64_t)w * 12 - 4, PYDNET_FORMAT_RGB_F32},
          "stride"},
+        /* rows past the address space: they were read at random (a segfault) */
+        {"row stride 2^62", {rgb, h, w, INT64_C(1) << 62, PYDNET_FORMAT_RGB_U8}, "address space"},
+        {"f32 row stride 2^63 - 4", {f32, h, w, INT64_MAX - 3, PYDNET_FORMAT_RGB_F32},
+         "address space"},
     };
     for (size_t i = 0; i < sizeof bad / sizeof bad[0]; i++) {
         f = bad[i].frame;
