@@ -16,6 +16,7 @@ import stat
 import sys
 from collections.abc import Iterable
 from pathlib import Path
+from typing import BinaryIO
 
 from .errors import OutputError
 
@@ -36,23 +37,30 @@ class FileTooLargeError(OSError):
     """read_regular_file's file holds more than the limit."""
 
 
-def read_regular_file(path: str | os.PathLike[str], limit: int) -> bytes:
-    """The bytes of the regular file at ``path``, which holds at most ``limit`` of them. Checks
-    what was opened before reading: /dev/zero would be read forever, and a FIFO, opened
-    non-blocking, is refused instead of waited on. Raises NotRegularFileError, FileTooLargeError
-    (also for a file that grew past ``limit`` while read) or the OSError of the open or read."""
+def open_regular_file(path: str | os.PathLike[str]) -> BinaryIO:
+    """``path`` opened for reading, if it is a regular file (else NotRegularFileError, or the
+    OSError of the open). Opened non-blocking, so that a FIFO is refused instead of waited on;
+    the check is of what was opened, so that nothing can be swapped in between."""
     flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0)
     fd = os.open(path, flags | getattr(os, "O_BINARY", 0))
     try:
-        st = os.fstat(fd)  # of what was opened, so that nothing can be swapped in between
-        if not stat.S_ISREG(st.st_mode):
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
             raise NotRegularFileError(errno.EINVAL, "not a regular file", os.fsdecode(path))
-        if st.st_size > limit:
-            raise FileTooLargeError(errno.EFBIG, "file too large", os.fsdecode(path))
-        with open(fd, "rb", closefd=False) as f:
-            data = f.read(limit + 1)  # bounded: the file may grow meanwhile
-    finally:
+        return open(fd, "rb")
+    except BaseException:
         os.close(fd)
+        raise
+
+
+def read_regular_file(path: str | os.PathLike[str], limit: int) -> bytes:
+    """The bytes of the regular file at ``path`` (see open_regular_file), which holds at most
+    ``limit`` of them: /dev/zero would be read forever. Raises NotRegularFileError,
+    FileTooLargeError (also for a file that grew past ``limit`` while read) or the OSError of
+    the open or read."""
+    with open_regular_file(path) as f:
+        if os.fstat(f.fileno()).st_size > limit:
+            raise FileTooLargeError(errno.EFBIG, "file too large", os.fsdecode(path))
+        data = f.read(limit + 1)  # bounded: the file may grow meanwhile
     if len(data) > limit:
         raise FileTooLargeError(errno.EFBIG, "file too large", os.fsdecode(path))
     return data

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import TFCheckpointError
-from ..files import FileTooLargeError, NotRegularFileError, read_regular_file
+from ..files import FileTooLargeError, NotRegularFileError, open_regular_file, read_regular_file
 
 __all__ = ["BundleEntry", "TFCheckpoint", "crc32c", "resolve_prefix"]
 
@@ -544,13 +544,9 @@ class TFCheckpoint:
             raise TFCheckpointError(f"{name}: a {entry.dtype} tensor, which this reader skips")
         path = self.shard_path(entry.shard)
         try:
-            # non-blocking: a FIFO swapped in since _check_shards is refused, not waited on
-            flags = os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0)
-            with open(os.open(path, flags | getattr(os, "O_BINARY", 0)), "rb") as f:
-                st = os.fstat(f.fileno())
-                if not stat.S_ISREG(st.st_mode):
-                    raise TFCheckpointError(f"{path}: not a regular file; cannot read {name}")
-                available = st.st_size
+            # a FIFO swapped in since _check_shards is refused, not waited on
+            with open_regular_file(path) as f:
+                available = os.fstat(f.fileno()).st_size
                 if entry.offset + entry.size > available:  # checked before allocating
                     raise TFCheckpointError(
                         f"{path}: {available} bytes, but {name} is at bytes {entry.offset} to "
@@ -559,6 +555,8 @@ class TFCheckpoint:
                     )
                 f.seek(entry.offset)
                 data = f.read(entry.size)
+        except NotRegularFileError:
+            raise TFCheckpointError(f"{path}: not a regular file; cannot read {name}") from None
         except OSError as exc:
             raise TFCheckpointError(f"{path}: cannot read {name}: {exc.strerror or exc}") from None
         if len(data) != entry.size:
