@@ -54,8 +54,15 @@
  *     run alone). The crew records the pid it was made in; a crew from another process is
  *     abandoned: its memory is freed, its synchronisation objects never used, not even destroyed,
  *     and its threads never joined; a new crew is created. (glibc recycles the vanished threads'
- *     stacks itself.) If a pid of the parent were reused by a descendant that inherited a lock
- *     word naming it, that descendant would run alone: slower, never wrong, and never a hang.
+ *     stacks itself.)
+ *     A pid does not always tell a child from its parent: the first process of a PID namespace
+ *     (pid 1) that forks into a new PID namespace has a child that is pid 1 too, and a pid can be
+ *     reused by a descendant. So, where the kernel has it (Linux 4.14 on), the lock word and a
+ *     "this crew is ours" mark live in a page of their own advised MADV_WIPEONFORK, which every
+ *     child sees as zeros: a free lock and no crew of its own, whatever its pid. Without it, the
+ *     pid alone decides, and such a child runs alone (a lock word naming its pid) or on the
+ *     parent's crew, whose workers are gone, also alone: slower, never wrong, and never a hang,
+ *     but its pydnet_free would join threads that do not exist there.
  */
 #define _GNU_SOURCE /* syscall(), futex, sched_getaffinity, pthread_sigmask, clock_gettime */
 
@@ -69,6 +76,15 @@
 #include <stdlib.h>
 #include <time.h>
 #include <unistd.h>
+
+#if defined(__linux__)
+#include <sys/mman.h>
+#endif
+#if defined(MADV_WIPEONFORK) && !defined(PYD_THREADPOOL_NO_WIPEONFORK)
+#define USE_WIPEONFORK 1
+#else
+#define USE_WIPEONFORK 0
+#endif
 
 #if defined(__linux__) && !defined(PYD_THREADPOOL_NO_FUTEX)
 #include <linux/futex.h>
@@ -129,8 +145,17 @@ struct crew {
     worker worker[];
 };
 
-struct pyd_threadpool {
+/* The words a forked child must not inherit (race 7): in a page wiped at fork when the kernel
+ * can, else in the pool itself. */
+typedef struct process_words {
     _Atomic int owner;      /* 0, or the pid of the process whose thread is running a job */
+    _Atomic int crew_here;  /* the pool's crew was made in this process */
+} process_words;
+
+struct pyd_threadpool {
+    process_words *words;   /* the wiped page, or &pool->fallback */
+    process_words fallback;
+    size_t page;            /* the wiped page's size, 0 without one */
     _Atomic uint64_t solo_until;    /* now_ns() until which jobs run on the caller alone */
     _Atomic uint64_t straggled;     /* now_ns() of the last straggler, 0 for none */
     _Atomic uint64_t solo_ns;       /* the next fallback's length */
@@ -346,23 +371,60 @@ static void crew_destroy(crew *c) {
 
 /* ---------------------------------------------------------------- the pool */
 
+/* A page that forked children see as zeros, or NULL (`*size` 0) if this system has none. */
+static process_words *wiped_page(size_t *size) {
+    *size = 0;
+#if USE_WIPEONFORK
+    const long page = sysconf(_SC_PAGESIZE);
+    const size_t bytes = page >= (long)sizeof(process_words) ? (size_t)page : 4096;
+    void *p = mmap(NULL, bytes, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
+    if (p == MAP_FAILED) {
+        return NULL;
+    }
+    if (madvise(p, bytes, MADV_WIPEONFORK) != 0) { /* a kernel before 4.14: the pid decides */
+        munmap(p, bytes);
+        return NULL;
+    }
+    *size = bytes;
+    return p; /* zeros: a free lock, no crew */
+#else
+    return NULL;
+#endif
+}
+
+/* 1 if the pool's crew was made in this process (`self`): its workers are alive here. */
+static int crew_is_ours(const pyd_threadpool *pool, const crew *c, pid_t self) {
+    return c != NULL && c->pid == self && atomic_load(&pool->words->crew_here);
+}
+
 pyd_threadpool *pyd_threadpool_create(uint32_t threads) {
     pyd_threadpool *pool = malloc(sizeof *pool);
     if (pool == NULL) {
         return NULL;
     }
-    atomic_init(&pool->owner, 0);
+    atomic_init(&pool->fallback.owner, 0);
+    atomic_init(&pool->fallback.crew_here, 0);
+    pool->words = &pool->fallback;
+    pool->page = 0;
     atomic_init(&pool->solo_until, 0);
     atomic_init(&pool->straggled, 0);
     atomic_init(&pool->solo_ns, SOLO_MIN_NS);
     pool->threads = threads > 0 ? threads : 1;
     crew *c = NULL;
     if (pool->threads > 1) {
+        process_words *page = wiped_page(&pool->page);
+        if (page != NULL) {
+            pool->words = page;
+        }
         c = crew_create(pool->threads - 1, getpid());
         if (c == NULL) {
+            if (pool->page > 0) {
+                munmap(page, pool->page);
+            }
             free(pool);
             return NULL;
         }
+        atomic_store(&pool->words->crew_here, 1);
     }
     atomic_init(&pool->crew, c);
     return pool;
@@ -374,11 +436,14 @@ void pyd_threadpool_destroy(pyd_threadpool *pool) {
     }
     crew *c = atomic_load(&pool->crew);
     if (c != NULL) {
-        if (c->pid == getpid()) {
+        if (crew_is_ours(pool, c, getpid())) {
             crew_destroy(c);
         } else {
             free(c); /* race 7: a parent's crew, abandoned */
         }
+    }
+    if (pool->page > 0) {
+        munmap(pool->words, pool->page);
     }
     free(pool);
 }
@@ -389,13 +454,14 @@ uint32_t pyd_threadpool_threads(const pyd_threadpool *pool) {
 
 /* Takes the lock for this process; 0 if another thread of this process holds it. */
 static int try_lock(pyd_threadpool *pool, pid_t self) {
-    int held = atomic_load_explicit(&pool->owner, memory_order_relaxed);
+    _Atomic int *owner = &pool->words->owner;
+    int held = atomic_load_explicit(owner, memory_order_relaxed);
     for (;;) {
         if (held == (int)self) {
             return 0;
         }
         /* 0 (free), or another process's pid (held at fork time: race 7) */
-        if (atomic_compare_exchange_weak_explicit(&pool->owner, &held, (int)self,
+        if (atomic_compare_exchange_weak_explicit(owner, &held, (int)self,
                                                   memory_order_acquire, memory_order_relaxed)) {
             return 1;
         }
@@ -437,11 +503,13 @@ void pyd_threadpool_parallelize(pyd_threadpool *pool, pyd_task_fn fn, void *cont
         return;
     }
     crew *c = atomic_load(&pool->crew);
-    if (c == NULL || c->pid != self) { /* first job in a forked child (or after out of memory) */
+    if (!crew_is_ours(pool, c, self)) { /* first job in a forked child (or after out of memory) */
+        atomic_store(&pool->words->crew_here, 0);
         atomic_store(&pool->crew, NULL); /* before the free: a fork from here on sees no crew */
         free(c);
         c = crew_create(pool->threads - 1, self);
         atomic_store(&pool->crew, c);
+        atomic_store(&pool->words->crew_here, c != NULL);
         atomic_store_explicit(&pool->solo_until, 0, memory_order_relaxed); /* a new process */
         atomic_store_explicit(&pool->straggled, 0, memory_order_relaxed);
         atomic_store_explicit(&pool->solo_ns, SOLO_MIN_NS, memory_order_relaxed);
@@ -470,7 +538,7 @@ void pyd_threadpool_parallelize(pyd_threadpool *pool, pyd_task_fn fn, void *cont
             straggler(pool, end);
         }
     }
-    atomic_store_explicit(&pool->owner, 0, memory_order_release);
+    atomic_store_explicit(&pool->words->owner, 0, memory_order_release);
 }
 
 void pyd_threadpool_run(uint32_t threads, pyd_task_fn fn, void *context, size_t items) {

@@ -31,7 +31,9 @@
  * the thread that called fork(), so the pool records the process its workers belong to, and the
  * first call in another process abandons the old workers' state (memory copied from the parent,
  * which it frees without touching any lock a vanished thread may hold) and creates a new set of
- * workers there. No pthread_atfork handler and no global state are needed for this.
+ * workers there. The lock and a "this crew is ours" mark live in a page advised MADV_WIPEONFORK
+ * where the kernel has it, so a child whose pid equals its parent's is told apart as well. No
+ * pthread_atfork handler and no global state are needed for this.
  *
  * A failed pthread_create leaves the pool with fewer workers (down to none: the caller alone);
  * nothing aborts. Threads may have indices up to pyd_threadpool_threads() - 1 whatever the number

@@ -3,7 +3,8 @@
  * at 1..8 threads; thousands of tiny jobs in a row (a late worker touching a finished job shows
  * as an item run while its job is inactive, or twice); concurrent and nested callers; every
  * thread really running (a rendezvous that only completes when all of them hold an item at
- * once); fork after a job and during one, in the child and a grandchild, each child reaped with
+ * once); fork after a job and during one, in the child and a grandchild, and into a new PID
+ * namespace where the child has its parent's pid (1), each child reaped with
  * a timeout so that a hang fails instead of blocking; pthread_create failures, injected
  * through the link (-Wl,--wrap=pthread_create, see the Makefile), at creation and in a child;
  * and the busy-machine fallback to the caller alone after a straggler.
@@ -22,6 +23,7 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/mman.h>
 #include <sys/wait.h>
 #include <time.h>
 #include <unistd.h>
@@ -476,6 +478,121 @@ static void test_fork_during_job(void) {
     pyd_threadpool_destroy(pool);
 }
 
+#if defined(__linux__)
+/* ---- a child with its parent's pid: a PID namespace's first process (pid 1) that forks into a
+ * new PID namespace, whose first process is pid 1 too. Only the memory wiped at fork can tell
+ * the two apart. Needs PID namespaces (root, or user namespaces). */
+
+static int try_pid_namespace(void *argument) {
+    (void)argument;
+    return unshare(CLONE_NEWPID) != 0 && unshare(CLONE_NEWUSER | CLONE_NEWPID) != 0;
+}
+
+/* In a process that is pid 1: forks into a new PID namespace, so that the child is pid 1. */
+static int in_same_pid_child(int (*fn)(void *), void *arg) {
+    if (getpid() != 1 || unshare(CLONE_NEWPID) != 0) {
+        fprintf(stderr, "    pid %d: could not make a PID namespace\n", (int)getpid());
+        return -1;
+    }
+    return in_child(fn, arg);
+}
+
+static int same_pid_child_main(void *argument) {
+    if (getpid() != 1) {
+        fprintf(stderr, "    the child is pid %d, not its parent's pid 1\n", (int)getpid());
+        return 1;
+    }
+    return child_main(argument);
+}
+
+/* What a pid-1 parent does before its one fork into a new PID namespace (a process can unshare
+ * that only once, and cannot make threads after it: the kernel refuses CLONE_THREAD). */
+typedef struct same_pid_args {
+    uint32_t threads;
+    int during_job;         /* fork while another thread holds the pool with a job */
+} same_pid_args;
+
+static int same_pid_parent(void *argument) {
+    const same_pid_args *s = argument;
+    pyd_threadpool *pool = pyd_threadpool_create(s->threads);
+    if (pool == NULL) {
+        return 1;
+    }
+    int problems = run_meet(pool, s->threads, "pid 1");
+    _Atomic uint32_t release = 0;
+    gate_job job = {0, &release, 1, 0};
+    hold_args held = {pool, &job, s->threads};
+    pthread_t holder;
+    if (s->during_job) {
+        if (pthread_create(&holder, NULL, hold_main, &held) != 0) {
+            pyd_threadpool_destroy(pool);
+            return problems + 1;
+        }
+        problems += !wait_for(&job.arrived, s->threads);
+    }
+    child_args a = {pool, s->threads, 1};
+    if (in_same_pid_child(same_pid_child_main, &a) != 0) {
+        fprintf(stderr, "    the child with its parent's pid, forked %s a job, failed\n",
+                s->during_job ? "during" : "after");
+        problems++;
+    }
+    if (s->during_job) {
+        atomic_store(&release, 1);
+        pthread_join(holder, NULL);
+    }
+    problems += run_meet(pool, s->threads, "pid 1 after its child");
+    pyd_threadpool_destroy(pool);
+    return problems;
+}
+
+static int in_first_pid_namespace(void *argument) {
+    if (unshare(CLONE_NEWPID) != 0 && unshare(CLONE_NEWUSER | CLONE_NEWPID) != 0) {
+        return 1;
+    }
+    return in_child(same_pid_parent, argument); /* that child is pid 1 */
+}
+
+/* 1 if this kernel has MADV_WIPEONFORK, which the pool needs to tell such a child apart. */
+static int wipe_on_fork_available(void) {
+#if defined(MADV_WIPEONFORK)
+    const size_t bytes = 4096;
+    void *p = mmap(NULL, bytes, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
+    if (p == MAP_FAILED) {
+        return 0;
+    }
+    const int ok = madvise(p, bytes, MADV_WIPEONFORK) == 0;
+    munmap(p, bytes);
+    return ok;
+#else
+    return 0;
+#endif
+}
+
+static void test_fork_same_pid(void) {
+    if (fork_unsupported()) {
+        return;
+    }
+    if (!wipe_on_fork_available()) {
+        check_skip("no MADV_WIPEONFORK here (Linux before 4.14, or an emulator): such a child "
+                   "runs alone");
+        return;
+    }
+    if (in_child(try_pid_namespace, NULL) != 0) {
+        check_skip("PID namespaces are not available here (unshare refused)");
+        return;
+    }
+    for (int during_job = 0; during_job <= 1; during_job++) {
+        same_pid_args s = {3, during_job};
+        CHECK_MSG(in_child(in_first_pid_namespace, &s) == 0,
+                  "a child with its parent's pid, forked %s a job, did not run every thread, or "
+                  "hung", during_job ? "during" : "after");
+    }
+}
+
+#else
+static void test_fork_same_pid(void) { check_skip("PID namespaces are Linux's"); }
+#endif
+
 static int child_without_threads(void *argument) {
     limit_creates(0); /* this process's pthread_create fails from here on */
     child_args *a = argument;
@@ -610,6 +727,7 @@ const test_case threadpool_tests[] = {
     {"concurrent_and_nested_callers", test_concurrent_and_nested_callers},
     {"fork_after_job", test_fork_after_job},
     {"fork_during_job", test_fork_during_job},
+    {"fork_same_pid", test_fork_same_pid},
     {"pthread_create_failure", test_pthread_create_failure},
     {"busy_machine_falls_back_to_the_caller", test_busy_machine_falls_back_to_the_caller},
     {NULL, NULL},
