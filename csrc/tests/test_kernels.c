@@ -320,6 +320,9 @@ static void test_conv3x3(void) {
         {2, 3, 4, 4, 29, 31, 2, 0, 0, 1, 1, 1, 0, 0},
         {33, 31, 24, 29, 40, 40, 2, 1, 1, 1, 1, 1, 0, 0}, /* several panels and channel blocks */
         {16, 16, 64, 64, 96, 96, 1, 1, 1, 1, 1, 1, 0, 0}, /* k = 576, many output blocks */
+        /* the deepest levels' shapes, more weights than patches: k = 1728 and 1152 */
+        {4, 8, 192, 192, 192, 192, 1, 1, 1, 1, 1, 1, 0, 0},
+        {8, 16, 128, 128, 192, 192, 2, 0, 0, 1, 1, 1, 0, 0},
         {7, 9, 3, 3, 8, 8, 1, 1, 1, 1, 1, 1, 0, 5},       /* float rows with padding */
         /* 8-bit frames read in place by the first layer: RGB and BGR, padded rows */
         {9, 7, 3, 3, 16, 16, 2, 1, 1, 1, 1, 1, PYD_INPUT_RGB_U8, 0},
