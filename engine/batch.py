@@ -23,7 +23,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .errors import InvalidInputError, MissingDependencyError, PyDNetError
+from .errors import InvalidInputError, MissingDependencyError, PyDNetError, shown
 from .files import file_identity
 from .media import (
     IMAGE_EXTENSIONS,
@@ -101,7 +101,7 @@ def named_format(output: str, named: str, fmt: str | None) -> str:
     """The format of an output file whose extension names one (``named``, see output_format):
     --format ``fmt`` if it agrees (png16 is a .png too) or is None, else InvalidInputError."""
     if fmt not in (None, named) and not (fmt == "png16" and named == "png"):
-        raise InvalidInputError(f"-o {output} is a .{named} file but --format is {fmt}")
+        raise InvalidInputError(f"-o {shown(output)} is a .{named} file but --format is {fmt}")
     return fmt or named
 
 

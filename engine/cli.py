@@ -26,6 +26,7 @@ from . import (
     load_bundled,
     load_pretrained,
 )
+from .errors import shown
 from .files import overwritten_source
 from .inputs import load_image, parse_size
 from .outputs import FORMATS, OutputError
@@ -247,7 +248,9 @@ def _sample_format(output: str, fmt: str | None) -> str:
     if named is not None:
         fmt = named_format(output, named, fmt)
     if fmt is None:
-        raise InvalidInputError(f"-o {output}: name a .png, .npy or .pfm file (or give --format)")
+        raise InvalidInputError(
+            f"-o {shown(output)}: name a .png, .npy or .pfm file (or give --format)"
+        )
     if fmt == "mp4":
         raise InvalidInputError("--sample is a photograph: mp4 is for videos (use png)")
     return fmt
@@ -271,7 +274,7 @@ def _run_sample(model: Any, args: argparse.Namespace, options: Any, fmt: str) ->
     h, w = model.network_size(options.size)
     print(
         f"scikit-image's astronaut photograph ({img.shape[0]}x{img.shape[1]}) -> "
-        f"{args.output}: level {options.level}, network input {h}x{w}, {model.threads} "
+        f"{shown(args.output)}: level {options.level}, network input {h}x{w}, {model.threads} "
         f"threads, {elapsed * 1e3:.1f} ms (first call)"
     )
     if args.timing:
@@ -302,8 +305,8 @@ def _run(args: argparse.Namespace) -> int:
         played = overwritten_source(args.output, [args.camera])  # a video file played live
         if played is not None:
             raise InvalidInputError(
-                f"the output {args.output} would replace the input {played} (the same file); "
-                "nothing was written: write to another folder or file name with -o"
+                f"the output {shown(args.output)} would replace the input {shown(played)} (the "
+                "same file); nothing was written: write to another folder or file name with -o"
             )
     if args.ray is not None:
         from .distributed import require_ray

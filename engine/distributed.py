@@ -40,6 +40,7 @@ from .errors import (
     UntrainedModelWarning,
     WeightsIOError,
     import_optional,
+    shown,
 )
 from .model import load_bytes
 
@@ -123,7 +124,7 @@ class ClusterSummary(batch.Summary):
 def _names(items: dict[str, Any], limit: int = 10) -> str:
     names = list(items)
     more = f" and {len(names) - limit} more" if len(names) > limit else ""
-    return ", ".join(names[:limit]) + more
+    return ", ".join(shown(n) for n in names[:limit]) + more
 
 
 class _Progress:

@@ -10,6 +10,14 @@ import importlib
 from types import ModuleType
 
 
+def shown(text: object) -> str:
+    """A name or path for a message: as it is if every character is printable, else its repr. A
+    file name can hold a newline or a terminal escape, which printed raw would forge or garble
+    the lines around it (a batch run names the outputs after its inputs)."""
+    text = str(text)
+    return text if text.isprintable() else repr(text)
+
+
 class PyDNetError(Exception):
     """Base class of every error this package raises.
 

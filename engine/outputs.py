@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import InvalidInputError, OutputError
+from .errors import InvalidInputError, OutputError, shown
 from .files import create_temporary, output_target, write_atomically
 from .media import require
 from .model import RelativeDepth
@@ -66,7 +66,7 @@ def output_error(path: str | os.PathLike[str], error: OSError) -> OutputError:
         reason = error.strerror + (f"; {advice}" if advice else "")
     else:
         reason = " ".join(str(error).split())
-    out = OutputError(f"cannot write {os.fspath(path)}: {reason}")
+    out = OutputError(f"cannot write {shown(os.fspath(path))}: {reason}")
     out.errno = error.errno
     return out
 
@@ -451,7 +451,7 @@ class VideoWriter:
         lines = [line for line in lines if line]
         self.abort()
         reason = lines[-1] if lines else "the video encoder (ffmpeg) failed"
-        return OutputError(f"cannot write {self.path}: {reason}")
+        return OutputError(f"cannot write {shown(self.path)}: {reason}")
 
     def _stop(self) -> int:
         process = self._process

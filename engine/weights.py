@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .constants import FORMAT_VERSION, MAX_INPUT_SIDE
-from .errors import InvalidInputError, WeightsFormatError, WeightsIOError
+from .errors import InvalidInputError, WeightsFormatError, WeightsIOError, shown
 from .files import FileTooLargeError, NotRegularFileError, read_regular_file, write_atomically
 
 __all__ = [
@@ -302,9 +302,7 @@ MAX_PROBLEM_LINES = 20
 def shown_name(name: object, limit: int = 120) -> str:
     """A tensor name from a file, for a message: as it is if printable and short, else its repr
     cut to ``limit`` characters (a name can hold a newline or a terminal escape)."""
-    text = str(name)
-    if not text.isprintable():
-        text = repr(text)
+    text = shown(name)
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 

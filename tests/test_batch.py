@@ -260,6 +260,26 @@ def test_missing_folder_and_folder_in_the_way(tree, weights, tmp_path, capsys):
     assert files_under(out) == {"b.npy"}
 
 
+def test_names_with_a_newline_or_escape_are_quoted(tree, weights, tmp_path, capsys):
+    # Outputs are named after the inputs, which can hold a newline or a terminal escape: printed
+    # raw, a failure about one would forge a line of the run's output.
+    root, _ = tree
+    work = tmp_path / "in"
+    work.mkdir()
+    forged = "a\nwrote x.npy \x1b[2J"
+    (work / f"{forged}.png").write_bytes((root / "b.png").read_bytes())
+    out = tmp_path / "out"
+    (out / f"{forged}.npy").mkdir(parents=True)  # in the way of its output
+    code = cli(work, "-o", out, "--format", "npy", *SIZE_ARG, weights=weights)
+    captured = capsys.readouterr()
+    assert code == 1 and "0 written, 0 skipped, 1 failed" in captured.out
+    assert "Is a directory" in captured.err
+    assert repr(str(out / f"{forged}.npy")) in captured.err
+    assert "\x1b" not in captured.err and not any(
+        line.startswith("wrote") for line in captured.err.splitlines()
+    )
+
+
 def test_process_per_input_equals_the_pipelined_run(tree, model, tmp_path):
     """What a worker process calls per input (expand, then process) writes what run writes."""
     root, _ = tree

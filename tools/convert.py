@@ -25,6 +25,7 @@ import sys
 from pathlib import Path
 
 from pydnet_engine import ConversionError, PyDNetError
+from pydnet_engine.errors import shown
 from pydnet_engine.importers.common import ConversionSummary
 from pydnet_engine.inputs import parse_size
 from pydnet_engine.weights import HEADS, PADDINGS, RESIZES
@@ -166,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
 
     d = summary.descriptor
-    print(f"wrote {summary.output} ({summary.file_size} bytes)")
+    print(f"wrote {shown(summary.output)} ({summary.file_size} bytes)")
     for note in summary.notes:
         print(f"  {note}")
     print(f"  tensors:            {summary.tensor_count}")

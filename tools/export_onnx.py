@@ -19,6 +19,7 @@ import sys
 from typing import Any
 
 from pydnet_engine import PyDNetError
+from pydnet_engine.errors import shown
 from pydnet_engine.exporters.onnx import weights_to_onnx, write_onnx
 from pydnet_engine.inputs import parse_size
 from pydnet_engine.weights import read_weights
@@ -85,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
         return "x".join(str(d.dim_value) for d in value_info.type.tensor_type.shape.dim)
 
     resized = "resized to the input size" if not args.no_resize else "at the level's resolution"
-    print(f"wrote {args.output} ({file_size} bytes)")
+    print(f"wrote {shown(args.output)} ({file_size} bytes)")
     print(f"  level:     {args.level} ({resized}, {desc.resize} resize)")
     print(f"  input:     image {dims(model.graph.input[0])} float32, RGB in [0, 1]")
     print(f"  output:    disparity {dims(model.graph.output[0])} (fraction of the image width)")
