@@ -552,9 +552,10 @@ static int in_first_pid_namespace(void *argument) {
     return in_child(same_pid_parent, argument); /* that child is pid 1 */
 }
 
-/* 1 if this kernel has MADV_WIPEONFORK, which the pool needs to tell such a child apart. */
+/* 1 if this kernel has MADV_WIPEONFORK, which the pool needs to tell such a child apart (and
+ * the pool is built to use it). */
 static int wipe_on_fork_available(void) {
-#if defined(MADV_WIPEONFORK)
+#if defined(MADV_WIPEONFORK) && !defined(PYD_THREADPOOL_NO_WIPEONFORK)
     const size_t bytes = 4096;
     void *p = mmap(NULL, bytes, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
     if (p == MAP_FAILED) {
