@@ -59,10 +59,13 @@
  *     (pid 1) that forks into a new PID namespace has a child that is pid 1 too, and a pid can be
  *     reused by a descendant. So, where the kernel has it (Linux 4.14 on), the lock word and a
  *     "this crew is ours" mark live in a page of their own advised MADV_WIPEONFORK, which every
- *     child sees as zeros: a free lock and no crew of its own, whatever its pid. Without it, the
- *     pid alone decides, and such a child runs alone (a lock word naming its pid) or on the
- *     parent's crew, whose workers are gone, also alone: slower, never wrong, and never a hang,
- *     but its pydnet_free would join threads that do not exist there.
+ *     child sees as zeros: a free lock and no crew of its own, whatever its pid. Without it
+ *     (kernels before 4.14, other systems, an emulator that accepts the advice and ignores it),
+ *     the pid alone decides, and such a child runs its jobs alone, correctly (a lock word naming
+ *     its pid, or the parent's crew taken for its own, whose workers are gone); but destroying
+ *     the pool there joins the parent's worker handles, which glibc may have handed to the
+ *     child's own new threads, and the condition-variable build can wait forever on the
+ *     vanished waiters. Only that case, which the pid cannot see, remains.
  */
 #define _GNU_SOURCE /* syscall(), futex, sched_getaffinity, pthread_sigmask, clock_gettime */
 

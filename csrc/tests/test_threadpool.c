@@ -552,8 +552,13 @@ static int in_first_pid_namespace(void *argument) {
     return in_child(same_pid_parent, argument); /* that child is pid 1 */
 }
 
-/* 1 if this kernel has MADV_WIPEONFORK, which the pool needs to tell such a child apart (and
- * the pool is built to use it). */
+#if defined(MADV_WIPEONFORK) && !defined(PYD_THREADPOOL_NO_WIPEONFORK)
+static int child_sees_zero(void *argument) { return *(volatile int *)argument != 0; }
+#endif
+
+/* 1 if a forked child sees a page advised MADV_WIPEONFORK as zeros (tried: an emulator can
+ * accept the advice and ignore it), which the pool needs to tell such a child apart, and the
+ * pool is built to use it. */
 static int wipe_on_fork_available(void) {
 #if defined(MADV_WIPEONFORK) && !defined(PYD_THREADPOOL_NO_WIPEONFORK)
     const size_t bytes = 4096;
@@ -561,7 +566,9 @@ static int wipe_on_fork_available(void) {
     if (p == MAP_FAILED) {
         return 0;
     }
-    const int ok = madvise(p, bytes, MADV_WIPEONFORK) == 0;
+    int ok = madvise(p, bytes, MADV_WIPEONFORK) == 0;
+    *(volatile int *)p = 42;
+    ok = ok && in_child(child_sees_zero, p) == 0;
     munmap(p, bytes);
     return ok;
 #else
