@@ -483,9 +483,18 @@ static void test_fork_during_job(void) {
  * new PID namespace, whose first process is pid 1 too. Only the memory wiped at fork can tell
  * the two apart. Needs PID namespaces (root, or user namespaces). */
 
+static int is_pid_one(void *argument) {
+    (void)argument;
+    return getpid() != 1;
+}
+
+/* 0 if this process can fork a child into a new PID namespace, where it is pid 1. */
 static int try_pid_namespace(void *argument) {
     (void)argument;
-    return unshare(CLONE_NEWPID) != 0 && unshare(CLONE_NEWUSER | CLONE_NEWPID) != 0;
+    if (unshare(CLONE_NEWPID) != 0 && unshare(CLONE_NEWUSER | CLONE_NEWPID) != 0) {
+        return 1;
+    }
+    return in_child(is_pid_one, NULL) != 0;
 }
 
 /* In a process that is pid 1: forks into a new PID namespace, so that the child is pid 1. */
