@@ -488,13 +488,16 @@ static int is_pid_one(void *argument) {
     return getpid() != 1;
 }
 
+/* 0 if this process's next child goes into a new PID namespace (as root, or through a user
+ * namespace where those are allowed). */
+static int unshare_pid_namespace(void) {
+    return unshare(CLONE_NEWPID) != 0 && unshare(CLONE_NEWUSER | CLONE_NEWPID) != 0;
+}
+
 /* 0 if this process can fork a child into a new PID namespace, where it is pid 1. */
 static int try_pid_namespace(void *argument) {
     (void)argument;
-    if (unshare(CLONE_NEWPID) != 0 && unshare(CLONE_NEWUSER | CLONE_NEWPID) != 0) {
-        return 1;
-    }
-    return in_child(is_pid_one, NULL) != 0;
+    return unshare_pid_namespace() != 0 || in_child(is_pid_one, NULL) != 0;
 }
 
 /* In a process that is pid 1: forks into a new PID namespace, so that the child is pid 1. */
@@ -555,7 +558,7 @@ static int same_pid_parent(void *argument) {
 }
 
 static int in_first_pid_namespace(void *argument) {
-    if (unshare(CLONE_NEWPID) != 0 && unshare(CLONE_NEWUSER | CLONE_NEWPID) != 0) {
+    if (unshare_pid_namespace() != 0) {
         return 1;
     }
     return in_child(same_pid_parent, argument); /* that child is pid 1 */
