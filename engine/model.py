@@ -545,7 +545,8 @@ def load(
     (the best this CPU supports), or force "scalar", "avx2", "avx512" or "neon" (an ISA the CPU
     lacks raises UnsupportedError); None reads $PYDNET_ISA, else "auto". conv: the algorithm of
     the stride-1 convolutions, "auto" (per layer by map size), "im2col", "winograd" (F(6,3) or
-    F(4,3) by size), "winograd4" or "winograd6"; None reads $PYDNET_CONV, else "auto". plan:
+    F(4,3) by size), "winograd2", "winograd4" or "winograd6"; None reads $PYDNET_CONV, else
+    "auto". plan:
     per-layer algorithms, overriding conv for the layers it names: a Model's .plan, or
     "measure" for the fastest on this machine (measured once, a few seconds, then cached per
     weights, CPU, isa and threads; see pydnet_engine.plans)."""

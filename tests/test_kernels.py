@@ -109,8 +109,10 @@ def dot_tolerance(absref: np.ndarray, k: int) -> np.ndarray:
 # multiply the rounding of the transformed input and weights by the norms of A, B and G
 # (Barabasz et al., arXiv 1803.10986), more for F(6,3)'s larger matrices. Measured worst ratios
 # over WINOGRAD_SIZES x WINOGRAD_CHANNELS and a 96 -> 64 layer, every micro-kernel here: 1.16
-# (F(4,3)) and 5.3 (F(6,3)); the factors leave about 3.5x over that.
-WINOGRAD_ERROR_FACTOR = {4: 4.0, 6: 20.0}
+# (F(4,3)) and 5.3 (F(6,3)); the factors leave about 3.5x over that. F(2,3), whose matrices hold
+# only 0, +-1 and +-1/2, stays below the direct tolerance: 0.099 at worst over the same cases and
+# 8x16 and 16x32 maps of 96 -> 64 and 128 -> 128 channels (AVX2 and scalar kernels), so 0.4.
+WINOGRAD_ERROR_FACTOR = {2: 0.4, 4: 4.0, 6: 20.0}
 
 
 def assert_close(got, ref, tol, what: str) -> None:
@@ -194,7 +196,7 @@ def run_conv3x3(
     lead=0,
     winograd=0,
 ):
-    """Runs the convolution on the kernel: im2col, or with winograd = 4 or 6 Winograd F(m, 3).
+    """Runs the convolution on the kernel: im2col, or with winograd = 2, 4 or 6 Winograd F(m, 3).
     The input is the channel slice [in_offset, in_offset + Cin) of a
     buffer with in_stride = Cin + in_extra (other channels NaN); the output is written to channels
     [out_offset, out_offset + Cout) of a buffer with out_stride = Cout + out_extra, starting `lead`
@@ -325,7 +327,7 @@ WINOGRAD_SIZES = [(1, 1), (2, 3), (4, 4), (5, 7), (6, 6), (7, 13), (12, 12), (13
 WINOGRAD_CHANNELS = [(1, 1), (3, 7), (8, 8), (16, 16), (17, 33), (24, 96)]
 
 
-@pytest.mark.parametrize("m", [4, 6])
+@pytest.mark.parametrize("m", [2, 4, 6])
 @pytest.mark.parametrize("kernel", KERNEL_PARAMS)
 @pytest.mark.parametrize("h,w", WINOGRAD_SIZES, ids=[f"{h}x{w}" for h, w in WINOGRAD_SIZES])
 def test_winograd_sweep(kernel, m, h, w):
@@ -339,7 +341,7 @@ def test_winograd_sweep(kernel, m, h, w):
         check_conv(kernel, x, wt, b, 1, "torch", activation, alpha, winograd=m)
 
 
-@pytest.mark.parametrize("m", [4, 6])
+@pytest.mark.parametrize("m", [2, 4, 6])
 @pytest.mark.parametrize("kernel", KERNEL_PARAMS)
 def test_winograd_blocks_and_tail(kernel, m):
     """A layer of hundreds of tiles, so that 2 and 3 threads cut it into blocks of several
@@ -349,7 +351,7 @@ def test_winograd_blocks_and_tail(kernel, m):
     check_conv(kernel, x, wt, b, 1, "torch", LEAKY, 0.2, threads=(1, 2, 3), winograd=m)
 
 
-@pytest.mark.parametrize("m", [4, 6])
+@pytest.mark.parametrize("m", [2, 4, 6])
 def test_winograd_error_is_bounded(m):
     """The largest error of Winograd, relative to the direct-convolution tolerance, over whole
     tiles and every channel pairing: below WINOGRAD_ERROR_FACTOR, and that factor not 10x above
@@ -377,7 +379,8 @@ def test_winograd_refuses_what_it_cannot_run():
     shape.stride, shape.pad_top, shape.pad_left = 1, 1, 1
     buf = np.zeros(64, np.float32)
     args = (shape, fptr(buf), fptr(buf), fptr(buf), fptr(buf), 1)
-    assert lib.pyd_conv3x3_winograd_run(5, kernel.index, *args) == -1
+    for m in (0, 1, 3, 5, 8):
+        assert lib.pyd_conv3x3_winograd_run(m, kernel.index, *args) == -1
     assert lib.pyd_conv3x3_winograd_run(4, -1, *args) == -1
     shape.stride = 2
     assert lib.pyd_conv3x3_winograd_run(4, kernel.index, *args) == -1

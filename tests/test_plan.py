@@ -19,7 +19,12 @@ from pydnet_engine import plans
 from pydnet_engine._pydnet import ffi, lib
 from pydnet_engine.weights import encode_weights, random_state
 
-ALGORITHMS = {"im2col": "im2col", "winograd4": "winograd F4", "winograd6": "winograd F6"}
+ALGORITHMS = {
+    "im2col": "im2col",
+    "winograd2": "winograd F2",
+    "winograd4": "winograd F4",
+    "winograd6": "winograd F6",
+}
 
 
 def small_bytes() -> bytes:
@@ -44,7 +49,7 @@ def profiled_algorithms(model, size=(256, 512)) -> dict[str, str]:
     return out
 
 
-@pytest.mark.parametrize("conv", ["auto", "im2col", "winograd4", "winograd6"])
+@pytest.mark.parametrize("conv", ["auto", "im2col", "winograd2", "winograd4", "winograd6"])
 def test_plan_names_every_conv_layer_as_the_pass_runs_it(conv):
     model = pydnet_engine.load_bytes(model_bytes(), threads=2, conv=conv)
     plan = parse(model.plan)
@@ -108,9 +113,12 @@ def test_mixed_plan_matches_reference(padding, resize, size):
         ("", None),  # empty: every layer follows conv
         ("L1.estimator.disp3", "is not name=algorithm"),
         ("=im2col", "is not name=algorithm"),
-        ("L1.estimator.disp3=fft", "must be im2col, winograd4 or winograd6"),
-        ("L1.estimator.disp3=winograd6=im2col", "must be im2col, winograd4 or winograd6"),
-        ("L1.estimator.disp3=Winograd6", "must be im2col, winograd4 or winograd6"),
+        ("L1.estimator.disp3=fft", "must be im2col, winograd2, winograd4 or winograd6"),
+        (
+            "L1.estimator.disp3=winograd6=im2col",
+            "must be im2col, winograd2, winograd4 or winograd6",
+        ),
+        ("L1.estimator.disp3=Winograd6", "must be im2col, winograd2, winograd4 or winograd6"),
         ("L7.estimator.disp3=im2col", "no 3x3 convolution layer or chain 'L7.estimator.disp3'"),
         ("L7.estimator=whole", "no 3x3 convolution layer or chain 'L7.estimator'"),
         ("L0.estimator=whole", "no 3x3 convolution layer or chain"),
@@ -307,8 +315,9 @@ def test_buffers_that_never_live_together_share_the_workspace(level):
         assert band_rows(model) == {}
         sizes[threads] = lib.pydnet_workspace_size(model._handle, level, 0, 0)
     weights = winograd_weight_bytes(model)
-    # the rule's Winograd layers at 256x512: conv1b-conv4b and the decoders of levels 1-4
-    assert len(weights) == 20
+    # the rule's Winograd layers at 256x512: conv1b-conv4b and the decoders of levels 1-4, and
+    # with AVX2 conv5b and the level-5 decoder (F(2,3), prepack.c)
+    assert len(weights) == (25 if model.isa == "avx2" else 20)
     fullest, every = fullest_step_bytes(model.info, level, 256, 512, weights)
     scratch = 2 * (sizes[2] - sizes[1])  # both threads' shares
     assert scratch > 0

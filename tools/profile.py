@@ -37,7 +37,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--size", type=parse_size, default=(256, 512), help="HxW (256x512)")
     parser.add_argument("--repeats", type=int, default=60)
     parser.add_argument(
-        "--conv", default=None, help="auto, im2col, winograd, winograd4 or winograd6 ($PYDNET_CONV)"
+        "--conv",
+        default=None,
+        help="auto, im2col, winograd, winograd2, winograd4 or winograd6 ($PYDNET_CONV)",
     )
     parser.add_argument("--plan", default=None, help="a Model's .plan, or 'measure'")
     args = parser.parse_args(argv)

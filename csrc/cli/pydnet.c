@@ -63,7 +63,8 @@ static void usage(FILE *out) {
             "  -t, --threads N      threads (default 0: all cores)\n"
             "      --isa NAME       auto (default), scalar, avx2, avx512 or neon\n"
             "      --conv NAME      stride-1 convolutions: auto (default: Winograd on large\n"
-            "                       maps), im2col (least memory), winograd, winograd4, winograd6\n"
+            "                       maps), im2col (least memory), winograd, winograd2,\n"
+            "                       winograd4, winograd6\n"
             "      --plan PLAN      per-layer algorithms and band heights, as 'measure' prints\n"
             "                       them (layers it does not name follow --conv); 'measure': time\n"
             "                       every layer with each algorithm on this machine first (a few\n"
@@ -232,9 +233,10 @@ static int parse_args(int argc, char **argv, options *o, int *done) {
             }
             break;
         case OPT_CONV:
-            if (parse_name(value, pydnet_conv_name, PYDNET_CONV_WINOGRAD_F6, &o->conv) != 0) {
+            if (parse_name(value, pydnet_conv_name, PYDNET_CONV_WINOGRAD_F2, &o->conv) != 0) {
                 return fail(EXIT_USAGE,
-                            "--conv '%s': give auto, im2col, winograd, winograd4 or winograd6",
+                            "--conv '%s': give auto, im2col, winograd, winograd2, winograd4 or "
+                            "winograd6",
                             value);
             }
             break;

@@ -84,7 +84,8 @@ typedef enum pydnet_conv {
     PYDNET_CONV_IM2COL = 1,         /* im2col + GEMM everywhere */
     PYDNET_CONV_WINOGRAD = 2,       /* Winograd on every stride-1 layer, F(6,3) or F(4,3) by size */
     PYDNET_CONV_WINOGRAD_F4 = 3,    /* Winograd F(4x4, 3x3) on every stride-1 layer */
-    PYDNET_CONV_WINOGRAD_F6 = 4     /* Winograd F(6x6, 3x3) on every stride-1 layer */
+    PYDNET_CONV_WINOGRAD_F6 = 4,    /* Winograd F(6x6, 3x3) on every stride-1 layer */
+    PYDNET_CONV_WINOGRAD_F2 = 5     /* Winograd F(2x2, 3x3) on every stride-1 layer */
 } pydnet_conv;
 
 /* pydnet_info.flags bits (docs/weights-format.md). */
@@ -143,12 +144,13 @@ typedef struct pydnet_options {
     /* NULL, or a per-layer plan as pydnet_measure_plan and pydnet_get_plan write it:
      * "name=algorithm" entries separated by commas, e.g.
      * "pyramid.conv1b=winograd4,L1.estimator.disp3=winograd6", each a 3x3 convolution layer
-     * (names as in pydnet_tensor_view) and im2col, winograd4 or winograd6 (stride-2 layers:
-     * im2col only), or a chain of layers run band-fused ("pyramid.conv<i>", an encoder level's
-     * two layers; "L<k>.estimator", a decoder's four) and its band height, "rows<n>" (rounded up
-     * to whole Winograd tiles) or "whole" (layer by layer: more memory). Listed layers take
-     * their algorithm from it, the others from `conv`; unlisted chains, the library's rule. Not
-     * kept past the load; a malformed plan fails the load with PYDNET_ERROR_INVALID_ARGUMENT. */
+     * (names as in pydnet_tensor_view) and im2col, winograd2, winograd4 or winograd6 (stride-2
+     * layers: im2col only), or a chain of layers run band-fused ("pyramid.conv<i>", an encoder
+     * level's two layers; "L<k>.estimator", a decoder's four) and its band height, "rows<n>"
+     * (rounded up to whole Winograd tiles) or "whole" (layer by layer: more memory). Listed
+     * layers take their algorithm from it, the others from `conv`; unlisted chains, the
+     * library's rule. Not kept past the load; a malformed plan fails the load with
+     * PYDNET_ERROR_INVALID_ARGUMENT. */
     const char *plan;
 } pydnet_options;
 
@@ -253,7 +255,8 @@ PYDNET_API const char *pydnet_isa_name(int32_t isa);
  * program can compare it with the header it was compiled against. */
 PYDNET_API const char *pydnet_version(void);
 
-/* A static name for a pydnet_conv: "auto", "im2col", "winograd", "winograd4", "winograd6";
+/* A static name for a pydnet_conv: "auto", "im2col", "winograd", "winograd4", "winograd6",
+ * "winograd2";
  * "unknown" past the last. */
 PYDNET_API const char *pydnet_conv_name(int32_t conv);
 

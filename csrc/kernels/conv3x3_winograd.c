@@ -1,5 +1,6 @@
-/* 3x3 stride-1 convolution by Winograd F(4x4, 3x3) or F(6x6, 3x3), fused per block of tiles:
- * transform the input of a block of nt tiles (a linear tile index that crosses tile rows), run
+/* 3x3 stride-1 convolution by Winograd F(2x2, 3x3), F(4x4, 3x3) or F(6x6, 3x3), fused per block
+ * of tiles: transform the input of a block of nt tiles (a linear tile index that crosses tile
+ * rows), run
  * one GEMM per frequency on the conv micro-kernels ([nt][cin] x [cin][cout], its rows a tile
  * apart in the tile-major buffers), and inverse-transform with bias and activation straight into
  * the output. A block's transformed input and GEMM output stay in L2; the whole layer's
@@ -163,7 +164,7 @@ int32_t pyd_conv3x3_winograd_run(int32_t m, int32_t ukernel, const pyd_conv3x3_s
                                  const float *input, const float *weights_oihw, const float *bias,
                                  float *output, int32_t threads) {
     const pyd_gemm_ukernel *uk = pyd_gemm_ukernel_at(ukernel);
-    if (uk == NULL || !pyd_isa_supported(uk->isa) || threads < 1 || (m != 4 && m != 6) ||
+    if (uk == NULL || !pyd_isa_supported(uk->isa) || threads < 1 || (m != 2 && m != 4 && m != 6) ||
         shape->stride != 1 || shape->in_format != PYD_INPUT_F32 || shape->in_row_stride != 0) {
         return -1;
     }

@@ -21,6 +21,8 @@ static const pyd_gemm_ukernel ukernels[] = {
 static const pyd_wino_transforms wino_transforms[] = {
 #define PYD_GEMM_UKERNEL(isa, fn, mr, nr)
 #define PYD_WINO_TRANSFORMS(isa, suffix)                                                          \
+    {PYDNET_ISA_##isa, 2, pyd_wino2_input__##suffix, pyd_wino2_output__##suffix,                  \
+     pyd_wino2_weights__##suffix},                                                                \
     {PYDNET_ISA_##isa, 4, pyd_wino4_input__##suffix, pyd_wino4_output__##suffix,                  \
      pyd_wino4_weights__##suffix},                                                                \
     {PYDNET_ISA_##isa, 6, pyd_wino6_input__##suffix, pyd_wino6_output__##suffix,                  \

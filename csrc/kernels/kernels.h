@@ -68,7 +68,7 @@ int32_t pyd_gemm_ukernel_run(int32_t ukernel, size_t mr, size_t nr, size_t k, co
                              size_t lda, const float *b, const float *bias, float *c, size_t ldc,
                              int32_t activation, float alpha);
 
-/* Runs one stride-1 3x3 convolution by Winograd F(m x m, 3 x 3), m = 4 or 6, with micro-kernel
+/* Runs one stride-1 3x3 convolution by Winograd F(m x m, 3 x 3), m = 2, 4 or 6, with micro-kernel
  * `ukernel` for the per-frequency GEMMs and the transforms of its ISA, packing (transforming) the
  * weights first. Returns 0, or -1 if it cannot run here or memory ran out. For tests. */
 int32_t pyd_conv3x3_winograd_run(int32_t m, int32_t ukernel, const pyd_conv3x3_shape *shape,
@@ -142,7 +142,7 @@ typedef struct pyd_gemm_ukernel {
 
 typedef struct pyd_wino_transforms {
     int32_t isa;            /* a pydnet_isa */
-    int32_t m;              /* the output tile: F(m x m, 3 x 3), 4 or 6 */
+    int32_t m;              /* the output tile: F(m x m, 3 x 3), 2, 4 or 6 */
     pyd_wino_input_fn *input;
     pyd_wino_output_fn *output;
     pyd_wino_weights_fn *weights;
@@ -150,9 +150,12 @@ typedef struct pyd_wino_transforms {
 
 #define PYD_GEMM_UKERNEL(isa, fn, mr, nr) pyd_gemm_ukernel_fn fn;
 #define PYD_WINO_TRANSFORMS(isa, suffix)                                                          \
-    pyd_wino_input_fn pyd_wino4_input__##suffix, pyd_wino6_input__##suffix;                       \
-    pyd_wino_output_fn pyd_wino4_output__##suffix, pyd_wino6_output__##suffix;                    \
-    pyd_wino_weights_fn pyd_wino4_weights__##suffix, pyd_wino6_weights__##suffix;
+    pyd_wino_input_fn pyd_wino2_input__##suffix, pyd_wino4_input__##suffix,                       \
+        pyd_wino6_input__##suffix;                                                                \
+    pyd_wino_output_fn pyd_wino2_output__##suffix, pyd_wino4_output__##suffix,                    \
+        pyd_wino6_output__##suffix;                                                               \
+    pyd_wino_weights_fn pyd_wino2_weights__##suffix, pyd_wino4_weights__##suffix,                 \
+        pyd_wino6_weights__##suffix;
 #include "kernels.inc"
 #undef PYD_GEMM_UKERNEL
 #undef PYD_WINO_TRANSFORMS
@@ -164,7 +167,8 @@ const pyd_gemm_ukernel *pyd_gemm_ukernel_at(int32_t index);
 /* The ISA's micro-kernel for a layer of `out_channels` outputs (the GEMM's N), NULL if the build
  * has none for the ISA. */
 const pyd_gemm_ukernel *pyd_select_gemm(int32_t isa, int32_t out_channels);
-/* The Winograd F(m, 3) transforms of the ISA (the portable ones if it has none); m is 4 or 6. */
+/* The Winograd F(m, 3) transforms of the ISA (the portable ones if it has none); m is 2, 4 or
+ * 6. */
 const pyd_wino_transforms *pyd_select_winograd(int32_t isa, int32_t m);
 /* The best ISA this CPU supports. */
 int32_t pyd_best_isa(void);
@@ -172,6 +176,7 @@ int32_t pyd_best_isa(void);
 /* The algorithm of a 3x3 convolution layer, chosen at load. Winograd's value is its tile m. */
 typedef enum pyd_conv_algorithm {
     PYD_CONV_ALGORITHM_IM2COL = 0,          /* im2col + GEMM (every stride-2 layer) */
+    PYD_CONV_ALGORITHM_WINOGRAD_F2 = 2,     /* Winograd F(2x2, 3x3) */
     PYD_CONV_ALGORITHM_WINOGRAD_F4 = 4,     /* Winograd F(4x4, 3x3) */
     PYD_CONV_ALGORITHM_WINOGRAD_F6 = 6      /* Winograd F(6x6, 3x3) */
 } pyd_conv_algorithm;

@@ -1,13 +1,16 @@
 /*
- * Winograd F(4x4, 3x3) and F(6x6, 3x3) input, output and kernel transforms (Lavin & Gray, CVPR
- * 2016), written once on a small vector layer that each including file defines for its ISA (VEC,
- * VL lanes, VLOAD, VSTORE, VADD, VSUB, VMULS, VFMAS, VZERO; for the kernel transform, in double,
- * DVEC, DVL lanes, DLOAD, DSTORE, DLOADF and DSTOREF from and to floats, DADD, DSUB, DMULS) and
- * compiles with its own flags only.
+ * Winograd F(2x2, 3x3), F(4x4, 3x3) and F(6x6, 3x3) input, output and kernel transforms (Lavin &
+ * Gray, CVPR 2016), written once on a small vector layer that each including file defines for
+ * its ISA (VEC, VL lanes, VLOAD, VSTORE, VADD, VSUB, VMULS, VFMAS, VZERO; for the kernel
+ * transform, in double, DVEC, DVL lanes, DLOAD, DSTORE, DLOADF and DSTOREF from and to floats,
+ * DADD, DSUB, DMULS) and compiles with its own flags only.
  * Channels are the vector lanes (NHWC): one tile is transformed VL channels at a time, columns
  * first, then rows, with the matrices below factored by hand so that shared terms are computed
  * once.
  *
+ * F(2,3), interpolation points 0, +-1, inf:
+ *   B^T = [1 0 -1 0; 0 1 1 0; 0 -1 1 0; 0 1 0 -1]
+ *   A^T = [1 1 1 0; 0 1 -1 -1]
  * F(4,3), interpolation points 0, +-1, +-2, inf:
  *   B^T = [4 0 -5 0 1 0; 0 -4 -4 1 1 0; 0 4 -4 -1 1 0; 0 -2 -1 2 1 0; 0 2 -1 -2 1 0; 0 4 0 -5 0 1]
  *   A^T = [1 1 1 1 1 0; 0 1 -1 2 -2 0; 0 1 1 4 4 0; 0 1 -1 8 -8 1]
@@ -18,6 +21,7 @@
  *   A^T = [1 1 1 1 1 1 1 0; 0 1 -1 2 -2 1/2 -1/2 0; 0 1 1 4 4 1/4 1/4 0;
  *          0 1 -1 8 -8 1/8 -1/8 0; 0 1 1 16 16 1/16 1/16 0; 0 1 -1 32 -32 1/32 -1/32 1]
  * and the kernel transforms G (alpha x 3), applied to each pass's weights (U = G w G^T):
+ *   F(2,3): G = [1 0 0; 1/2 1/2 1/2; 1/2 -1/2 1/2; 0 0 1]
  *   F(4,3): G = [1/4 0 0; -1/6 -1/6 -1/6; -1/6 1/6 -1/6; 1/24 1/12 1/6; 1/24 -1/12 1/6; 0 0 1]
  *   F(6,3): G = [1 0 0; -2/9 -2/9 -2/9; -2/9 2/9 -2/9; 1/90 1/45 2/45; 1/90 -1/45 2/45;
  *                32/45 16/45 8/45; 32/45 -16/45 8/45; 0 0 1]
@@ -39,6 +43,21 @@
 #else
 #define TILE_INLINE static inline
 #endif
+
+/* w = B^T d for F(2,3): four inputs, four outputs. */
+static inline void bt2_1d(const VEC d[4], VEC w[4]) {
+    w[0] = VSUB(d[0], d[2]);
+    w[1] = VADD(d[1], d[2]);
+    w[2] = VSUB(d[2], d[1]);
+    w[3] = VSUB(d[1], d[3]);
+}
+
+/* y = A^T m for F(2,3): four inputs, two outputs. */
+static inline void at2_1d(const VEC m[4], VEC y[2]) {
+    const VEC s = VADD(m[1], m[2]);
+    y[0] = VADD(m[0], s);
+    y[1] = VSUB(VSUB(m[1], m[2]), m[3]);
+}
 
 /* w = B^T d for F(4,3): six inputs, six outputs. */
 static inline void bt4_1d(const VEC d[6], VEC w[6]) {
@@ -91,6 +110,15 @@ static inline void at6_1d(const VEC m[8], VEC y[6]) {
     y[3] = VFMAS(VFMAS(a2, b2, 8.0f), c2, 0.125f);
     y[4] = VFMAS(VFMAS(a1, b1, 16.0f), c1, 0.0625f);
     y[5] = VADD(VFMAS(VFMAS(a2, b2, 32.0f), c2, 0.03125f), m[7]);
+}
+
+/* u = G x for F(2,3), in double: three inputs, four outputs. */
+static inline void g2_1d(const DVEC x[3], DVEC u[4]) {
+    const DVEC e = DMULS(DADD(x[0], x[2]), 0.5), o = DMULS(x[1], 0.5);
+    u[0] = x[0];
+    u[1] = DADD(e, o);
+    u[2] = DSUB(e, o);
+    u[3] = x[2];
 }
 
 /* u = G x for F(4,3), in double: three inputs, six outputs; the rows of opposite points share
@@ -328,9 +356,12 @@ static inline void store_n(float *p, VEC v, size_t n) {
         }                                                                                         \
     }
 
+DEFINE_INPUT(2, 4, bt2_1d)
+DEFINE_OUTPUT(2, 4, at2_1d)
 DEFINE_INPUT(4, 6, bt4_1d)
 DEFINE_OUTPUT(4, 6, at4_1d)
 DEFINE_INPUT(6, 8, bt6_1d)
 DEFINE_OUTPUT(6, 8, at6_1d)
+DEFINE_WEIGHTS(2, 4, g2_1d)
 DEFINE_WEIGHTS(4, 6, g4_1d)
 DEFINE_WEIGHTS(6, 8, g6_1d)

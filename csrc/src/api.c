@@ -76,6 +76,7 @@ const char *pydnet_conv_name(int32_t conv) {
     case PYDNET_CONV_WINOGRAD: return "winograd";
     case PYDNET_CONV_WINOGRAD_F4: return "winograd4";
     case PYDNET_CONV_WINOGRAD_F6: return "winograd6";
+    case PYDNET_CONV_WINOGRAD_F2: return "winograd2";
     default: return "unknown";
     }
 }
@@ -134,7 +135,7 @@ static pydnet_status load(const void *data, size_t size, const pydnet_options *o
     } else {
         m->isa = opts.isa;
     }
-    if (opts.conv < PYDNET_CONV_AUTO || opts.conv > PYDNET_CONV_WINOGRAD_F6) {
+    if (opts.conv < PYDNET_CONV_AUTO || opts.conv > PYDNET_CONV_WINOGRAD_F2) {
         pydnet_free(m);
         return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
                              "conv is %d; use a pydnet_conv value", (int)opts.conv);

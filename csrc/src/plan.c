@@ -56,6 +56,7 @@ static void add_conv(const pydnet_model *m, pyd_plan *p, const char *name, const
     pyd_step *s = add_step(p, PYD_STEP_CONV, name, in, out);
     s->algorithm = c->algorithm == PYD_CONV_ALGORITHM_WINOGRAD_F6   ? "winograd F6"
                    : c->algorithm == PYD_CONV_ALGORITHM_WINOGRAD_F4 ? "winograd F4"
+                   : c->algorithm == PYD_CONV_ALGORITHM_WINOGRAD_F2 ? "winograd F2"
                                                                     : "im2col";
     s->ukernel = c->ukernel;
     s->conv = c;

@@ -23,6 +23,11 @@
  * on one and on two threads (100 calls of each alternating), for 1.5 MB more transformed
  * weights (then kept from the load); F(6,3) at 32 and Winograd at 8 a side gained at most 1-3%
  * there, for 1.7 and 4.1 MB more.
+ * F(2,3) (16 floats a kernel instead of 36, and tiles enough for the micro-kernel's rows) takes
+ * the 8-a-side maps (conv5b and the level-5 decoder) on AVX2: on the Zen 3 EPYC each of those
+ * layers took 0.76-0.85x its im2col time on one and on two threads (tools/profile.py, 6
+ * alternating rounds); on the 4-a-side maps F(2,3) took 1.2-1.4x, and on 16 a side it was no
+ * faster than F(4,3). Not measured on the other ISAs, which keep im2col there.
  * Forced Winograd takes F(6,3) from the same side, else F(4,3). */
 static pyd_conv_algorithm choose_algorithm(const pydnet_model *m, const pyd_conv_layer *c) {
     if (c->stride != 1 || m->conv == PYDNET_CONV_IM2COL) {
@@ -33,12 +38,14 @@ static pyd_conv_algorithm choose_algorithm(const pydnet_model *m, const pyd_conv
     switch (m->conv) {
     case PYDNET_CONV_WINOGRAD_F4: return PYD_CONV_ALGORITHM_WINOGRAD_F4;
     case PYDNET_CONV_WINOGRAD_F6: return PYD_CONV_ALGORITHM_WINOGRAD_F6;
+    case PYDNET_CONV_WINOGRAD_F2: return PYD_CONV_ALGORITHM_WINOGRAD_F2;
     case PYDNET_CONV_WINOGRAD:
         return side >= f6_side ? PYD_CONV_ALGORITHM_WINOGRAD_F6 : PYD_CONV_ALGORITHM_WINOGRAD_F4;
     default:
-        return side >= f6_side ? PYD_CONV_ALGORITHM_WINOGRAD_F6
-               : side >= 16      ? PYD_CONV_ALGORITHM_WINOGRAD_F4
-                                 : PYD_CONV_ALGORITHM_IM2COL;
+        return side >= f6_side                          ? PYD_CONV_ALGORITHM_WINOGRAD_F6
+               : side >= 16                             ? PYD_CONV_ALGORITHM_WINOGRAD_F4
+               : side >= 8 && m->isa == PYDNET_ISA_AVX2 ? PYD_CONV_ALGORITHM_WINOGRAD_F2
+                                                        : PYD_CONV_ALGORITHM_IM2COL;
     }
 }
 
@@ -59,6 +66,7 @@ void pyd_conv_layer_name(const pydnet_model *m, const pyd_conv_layer *c, char *n
 static const char *algorithm_name(pyd_conv_algorithm a) {
     return a == PYD_CONV_ALGORITHM_WINOGRAD_F6   ? "winograd6"
            : a == PYD_CONV_ALGORITHM_WINOGRAD_F4 ? "winograd4"
+           : a == PYD_CONV_ALGORITHM_WINOGRAD_F2 ? "winograd2"
                                                  : "im2col";
 }
 
@@ -177,10 +185,10 @@ static pydnet_status plan_layer(const pydnet_model *m, const char *at, size_t en
                              (int)(entry < 64 ? entry : 64), at, (int)name_length, at);
     }
     int32_t algorithm = -1;
-    static const pyd_conv_algorithm algorithms[] = {PYD_CONV_ALGORITHM_IM2COL,
-                                                    PYD_CONV_ALGORITHM_WINOGRAD_F4,
-                                                    PYD_CONV_ALGORITHM_WINOGRAD_F6};
-    for (size_t a = 0; a < 3; a++) {
+    static const pyd_conv_algorithm algorithms[] = {
+        PYD_CONV_ALGORITHM_IM2COL, PYD_CONV_ALGORITHM_WINOGRAD_F2, PYD_CONV_ALGORITHM_WINOGRAD_F4,
+        PYD_CONV_ALGORITHM_WINOGRAD_F6};
+    for (size_t a = 0; a < sizeof algorithms / sizeof algorithms[0]; a++) {
         const char *n = algorithm_name(algorithms[a]);
         if (value_length == strlen(n) && memcmp(value, n, value_length) == 0) {
             algorithm = (int32_t)algorithms[a];
@@ -188,8 +196,8 @@ static pydnet_status plan_layer(const pydnet_model *m, const char *at, size_t en
     }
     if (algorithm < 0) {
         return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
-                             "plan entry '%.*s': the algorithm must be im2col, winograd4 or "
-                             "winograd6",
+                             "plan entry '%.*s': the algorithm must be im2col, winograd2, "
+                             "winograd4 or winograd6",
                              (int)(entry < 64 ? entry : 64), at);
     }
     if (chosen[found] >= 0) {

@@ -20,8 +20,10 @@
 #define MAX_ROWS 128    /* more than the deepest pass's rows */
 #define MAX_CHAINS 12   /* an encoder level and a decoder a level */
 
-static const int32_t algorithm_conv[3] = {PYDNET_CONV_IM2COL, PYDNET_CONV_WINOGRAD_F4,
-                                          PYDNET_CONV_WINOGRAD_F6};
+#define ALGORITHMS 4
+static const int32_t algorithm_conv[ALGORITHMS] = {PYDNET_CONV_IM2COL, PYDNET_CONV_WINOGRAD_F2,
+                                                   PYDNET_CONV_WINOGRAD_F4,
+                                                   PYDNET_CONV_WINOGRAD_F6};
 
 typedef struct measurement {
     int32_t candidates;
@@ -129,16 +131,20 @@ static int append(char *plan, size_t plan_size, const char *name, const char *va
     return 0;
 }
 
-/* The algorithm (0 im2col, 1 F(4,3), 2 F(6,3)) that `rule`, a pydnet_get_plan string, gives
- * layer `name`; 0 if it does not list it. */
+/* The algorithm (its index in algorithm_conv) that `rule`, a pydnet_get_plan string, gives
+ * layer `name`; 0 (im2col) if it does not list it. */
 static int rule_algorithm(const char *rule, const char *name) {
     const size_t n = strlen(name);
     for (const char *at = rule; (at = strstr(at, name)) != NULL; at += n) {
         if ((at == rule || at[-1] == ',') && at[n] == '=') {
             const char *value = at + n + 1;
-            return strncmp(value, "winograd6", 9) == 0   ? 2
-                   : strncmp(value, "winograd4", 9) == 0 ? 1
-                                                         : 0;
+            for (int a = 1; a < ALGORITHMS; a++) {
+                const char *n = pydnet_conv_name(algorithm_conv[a]);
+                if (strncmp(value, n, strlen(n)) == 0) {
+                    return a;
+                }
+            }
+            return 0;
         }
     }
     return 0;
@@ -183,12 +189,18 @@ static int32_t find_chains(const pydnet_layer_profile *rows, int32_t count, chai
         }
         chain *c = &chains[n++];
         snprintf(c->name, sizeof c->name, "%s", name);
-        int f4 = 0, f6 = 0; /* the members' Winograd tiles: 12 rows cover both */
+        /* the members' Winograd tiles (2, 4, 6): the least common multiple of theirs */
+        int32_t tile = 1;
         for (int32_t j = l; j < count && chain_member(&rows[j], name); j++) {
-            f4 |= strstr(rows[j].kernel, "F4") != NULL;
-            f6 |= strstr(rows[j].kernel, "F6") != NULL;
+            const char *f = strstr(rows[j].kernel, "winograd F");
+            const int32_t digit = f != NULL ? f[strlen("winograd F")] - '0' : 1;
+            const int32_t m = digit >= 1 && digit <= 9 ? digit : 1;
+            int32_t lcm = tile;
+            while (lcm % m != 0) {
+                lcm += tile;
+            }
+            tile = lcm;
         }
-        const int32_t tile = f4 && f6 ? 12 : f6 ? 6 : f4 ? 4 : 1;
         const int32_t rule = atoi(band + strlen(", band "));
         const int32_t least = (4 + tile - 1) / tile, most = rows[l].height / 4 / tile;
         c->bands[0] = rule;
@@ -253,8 +265,8 @@ pydnet_status pydnet_measure_plan(const void *data, size_t size, const pydnet_op
     }
     release(t);
     /* Phase 1: one model per algorithm. */
-    t->candidates = 3;
-    for (int c = 0; c < 3 && status == PYDNET_OK; c++) {
+    t->candidates = ALGORITHMS;
+    for (int c = 0; c < ALGORITHMS && status == PYDNET_OK; c++) {
         opts.conv = algorithm_conv[c];
         status = load(t, c, data, size, &opts, error);
     }
@@ -290,19 +302,19 @@ pydnet_status pydnet_measure_plan(const void *data, size_t size, const pydnet_op
     }
     for (int32_t l = 0; l < t->row_count && status == PYDNET_OK; l++) {
         /* A stride-1 convolution is what the Winograd candidates run by Winograd. */
-        const pydnet_layer_profile *f4 = &t->rows[1][l];
-        if (strncmp(f4->kernel, "winograd", strlen("winograd")) != 0) {
+        const pydnet_layer_profile *wino = &t->rows[1][l];
+        if (strncmp(wino->kernel, "winograd", strlen("winograd")) != 0) {
             continue;
         }
-        const int ruled = rule_algorithm(rule, f4->name);
+        const int ruled = rule_algorithm(rule, wino->name);
         int best = ruled;
-        for (int c = 0; c < 3; c++) {
+        for (int c = 0; c < ALGORITHMS; c++) {
             if (c != ruled && beats(t, c, ruled, NULL, NULL, l) &&
                 t->best[c][l] < t->best[best][l]) {
                 best = c;
             }
         }
-        if (append(plan, plan_size, f4->name, pydnet_conv_name(algorithm_conv[best])) != 0) {
+        if (append(plan, plan_size, wino->name, pydnet_conv_name(algorithm_conv[best])) != 0) {
             status = pyd_set_error(error, PYDNET_ERROR_UNSUPPORTED, "the plan does not fit");
         }
     }

@@ -458,7 +458,7 @@ static void test_load_arguments(void) {
                      PYDNET_ERROR_INVALID_ARGUMENT, "isa");
         CHECK(model == NULL);
     }
-    const int32_t bad_convs[] = {-1, 5, 1000};
+    const int32_t bad_convs[] = {-1, 6, 1000};
     for (size_t i = 0; i < 3; i++) {
         pydnet_options_init(&options);
         options.conv = bad_convs[i];
@@ -509,8 +509,8 @@ static void test_plans(void) {
         {"pyramid.conv1b", "name=algorithm"},
         {"=im2col", "name=algorithm"},
         {",", "name=algorithm"},
-        {"pyramid.conv1b=", "im2col, winograd4 or winograd6"},
-        {"pyramid.conv1b=winograd5", "im2col, winograd4 or winograd6"},
+        {"pyramid.conv1b=", "im2col, winograd2, winograd4 or winograd6"},
+        {"pyramid.conv1b=winograd5", "im2col, winograd2, winograd4 or winograd6"},
         {"pyramid.conv9b=im2col", "no 3x3 convolution layer"},
         {"pyramid.conv1a=winograd6", "stride-2"},
         {"pyramid.conv1b=im2col,pyramid.conv1b=winograd4", "twice"},

@@ -36,7 +36,7 @@ static double dot_tolerance(size_t k, double abs_sum) {
 }
 
 /* Winograd's allowed error as a multiple of that (tests/test_kernels.py: measured worst ratios
- * 1.16 for F(4,3) and 5.3 for F(6,3)). */
+ * 0.099 for F(2,3), 1.16 for F(4,3) and 5.3 for F(6,3)). */
 static double winograd_factor(int32_t m) { return m == 6 ? 20.0 : m == 4 ? 4.0 : 1.0; }
 
 /* One micro-kernel call of mr x nr (at most the tile) and reduction k, against a naive GEMM. */
@@ -350,8 +350,8 @@ static void test_conv3x3(void) {
     CHECK(ran >= 1);
 }
 
-/* Winograd F(4,3) and F(6,3) (stride 1, float input) on every micro-kernel: map sizes below,
- * at and past the tile, channel slices. */
+/* Winograd F(2,3), F(4,3) and F(6,3) (stride 1, float input) on every micro-kernel: map sizes
+ * below, at and past the tile, channel slices, the 8x16 maps F(2,3) runs in PyD-Net. */
 static void test_conv3x3_winograd(void) {
     const conv_case cases[] = {
         {1, 1, 2, 2, 3, 3, 1, 1, 1, 1, 1, 0, 0, 0},
@@ -362,13 +362,15 @@ static void test_conv3x3_winograd(void) {
         {25, 23, 24, 29, 40, 40, 1, 1, 1, 1, 1, 1, 0, 0},
         {16, 32, 64, 64, 96, 96, 1, 1, 1, 1, 1, 1, 0, 0},
         {12, 20, 96, 96, 64, 64, 1, 1, 1, 1, 1, 1, 0, 0},
+        {8, 16, 128, 128, 128, 128, 1, 1, 1, 1, 1, 1, 0, 0},
+        {8, 16, 136, 136, 96, 96, 1, 1, 1, 1, 1, 0, 0, 0}, /* L5.estimator.disp3 */
     };
     uint64_t state = 15;
     for (int32_t u = 0; u < pyd_gemm_ukernel_count(); u++) {
         if (!pyd_isa_supported(pyd_gemm_ukernel_isa(u))) {
             continue;
         }
-        for (int32_t m = 4; m <= 6; m += 2) {
+        for (int32_t m = 2; m <= 6; m += 2) {
             for (size_t i = 0; i < sizeof cases / sizeof cases[0]; i++) {
                 for (int32_t threads = 1; threads <= 2; threads++) {
                     conv_case_run(u, m, &cases[i], threads, &state);
@@ -381,7 +383,11 @@ static void test_conv3x3_winograd(void) {
     pyd_conv3x3_shape s = make_shape(&one, 8, 8, 0.0f);
     float *x = xmalloc(8 * 8 * 3 * sizeof(float));
     memset(x, 0, 8 * 8 * 3 * sizeof(float));
-    CHECK(pyd_conv3x3_winograd_run(5, 0, &s, x, x, x, x, 1) == -1);
+    for (int32_t m = 0; m <= 8; m++) {
+        if (m != 2 && m != 4 && m != 6) {
+            CHECK(pyd_conv3x3_winograd_run(m, 0, &s, x, x, x, x, 1) == -1);
+        }
+    }
     CHECK(pyd_conv3x3_winograd_run(4, -1, &s, x, x, x, x, 1) == -1);
     CHECK(pyd_conv3x3_winograd_run(4, pyd_gemm_ukernel_count(), &s, x, x, x, x, 1) == -1);
     s.stride = 2;
@@ -390,7 +396,9 @@ static void test_conv3x3_winograd(void) {
     free(x);
 }
 
-/* The kernel transform G (alpha x 3) of F(4,3) and F(6,3), as winograd_transforms.inc states it. */
+/* The kernel transform G (alpha x 3) of F(2,3), F(4,3) and F(6,3), as winograd_transforms.inc
+ * states it. */
+static const double g2[4][3] = {{1, 0, 0}, {0.5, 0.5, 0.5}, {0.5, -0.5, 0.5}, {0, 0, 1}};
 static const double g4[6][3] = {{1.0 / 4, 0, 0},          {-1.0 / 6, -1.0 / 6, -1.0 / 6},
                                 {-1.0 / 6, 1.0 / 6, -1.0 / 6}, {1.0 / 24, 1.0 / 12, 1.0 / 6},
                                 {1.0 / 24, -1.0 / 12, 1.0 / 6}, {0, 0, 1}};
@@ -415,9 +423,9 @@ static void test_winograd_weights(void) {
             continue;
         }
         const uint32_t nr = (uint32_t)pyd_gemm_ukernel_nr(u);
-        for (int32_t m = 4; m <= 6; m += 2) {
+        for (int32_t m = 2; m <= 6; m += 2) {
             const size_t a = (size_t)m + 2;
-            const double(*g)[3] = m == 4 ? g4 : g6;
+            const double(*g)[3] = m == 2 ? g2 : m == 4 ? g4 : g6;
             for (size_t i = 0; i < sizeof shapes / sizeof shapes[0]; i++) {
                 const int32_t cin = shapes[i][0], cout = shapes[i][1];
                 const size_t w_n = (size_t)cin * cout * 9;

@@ -49,10 +49,11 @@ static pydnet_model *load_arch(const char *arch, uint64_t seed, int layout, int3
 
 /* The convolution algorithms a model can be loaded with. */
 static const int32_t convs[] = {PYDNET_CONV_AUTO, PYDNET_CONV_IM2COL, PYDNET_CONV_WINOGRAD,
-                                PYDNET_CONV_WINOGRAD_F4, PYDNET_CONV_WINOGRAD_F6};
+                                PYDNET_CONV_WINOGRAD_F4, PYDNET_CONV_WINOGRAD_F6,
+                                PYDNET_CONV_WINOGRAD_F2};
 #define CONV_COUNT ((int)(sizeof convs / sizeof convs[0]))
-static const char *const conv_names[] = {"auto", "im2col", "winograd", "winograd F4",
-                                         "winograd F6"};
+static const char *const conv_names[] = {"auto",        "im2col",      "winograd",
+                                         "winograd F4", "winograd F6", "winograd F2"};
 
 /* The ISAs this CPU can run, scalar first; returns their number. */
 static int runnable_isas(int32_t *isas) {
