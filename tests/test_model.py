@@ -102,7 +102,7 @@ def test_large_input_band_fused_matches_reference(padding, resize, conv):
     )
 
 
-PHOTO_CASES = [("im2col", None), ("winograd6", None), ("winograd4", None)] + [
+PHOTO_CASES = [("im2col", None), ("winograd6", None), ("winograd4", None), ("winograd2", None)] + [
     ("winograd", isa)
     for isa in ISAS  # F(6,3) on level 1, F(4,3) below, on each ISA's kernels
 ]
