@@ -308,7 +308,7 @@ fuzz-run-ppm: $(FUZZ_DIR)/fuzz_ppm
 # Plans (pydnet_options.plan), from a few valid ones.
 fuzz-run-plan: $(FUZZ_DIR)/fuzz_plan
 	@rm -rf $(FUZZ_DIR)/plan-seeds && mkdir -p $(FUZZ_DIR)/plan-seeds $(FUZZ_DIR)/plan-corpus
-	printf 'pyramid.conv1b=winograd4,L1.estimator.disp3=winograd6' > $(FUZZ_DIR)/plan-seeds/algorithms
+	printf 'pyramid.conv1b=winograd4,L1.estimator.disp3=winograd6,pyramid.conv5b=winograd2' > $(FUZZ_DIR)/plan-seeds/algorithms
 	printf 'L1.estimator=rows6,pyramid.conv1=rows2,L2.estimator=whole' > $(FUZZ_DIR)/plan-seeds/bands
 	printf 'L1.disparity=winograd4,L3.estimator=rows4,pyramid.conv2a=im2col' > $(FUZZ_DIR)/plan-seeds/mixed
 	$(FUZZ_DIR)/fuzz_plan -max_total_time=$(FUZZ_SECONDS) $(if $(FUZZ_RUNS),-runs=$(FUZZ_RUNS)) \

@@ -3,7 +3,9 @@ by the C library (pydnet_measure_plan, a few seconds) and cached.
 
 A plan is a string of ``name=algorithm`` and ``chain=rows<n>`` entries (see pydnet_options.plan
 in pydnet.h). The cache holds one small text file per weights, CPU, ISA, thread count, network
-size and library version: ``plans/<key>.txt`` in the model cache folder (``$PYDNET_CACHE``, see
+size, library version and set of algorithms (a build with a new algorithm measures again: a plan
+names every layer, so an older one would keep it from every layer): ``plans/<key>.txt`` in the
+model cache folder (``$PYDNET_CACHE``, see
 pydnet_engine.files.cache_dir). A cached plan that the library refuses (a damaged file) is
 measured again; a cache that cannot be written costs a new measurement on the next load, nothing
 else.
@@ -18,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from ._pydnet import ffi, lib
+from .constants import CONVS
 from .errors import error_for_status
 from .files import cache_dir, read_regular_file, write_atomically
 
@@ -70,6 +73,7 @@ def plan_cache_path(data: bytes, threads: int, isa: str, size: tuple[int, int]) 
         str(_threads(threads)),
         f"{size[0]}x{size[1]}",
         version,
+        ",".join(CONVS),
     ):
         key.update(part.encode() + b"\0")
     return cache_dir() / "plans" / f"{key.hexdigest()[:32]}.txt"

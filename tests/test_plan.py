@@ -434,6 +434,16 @@ def test_load_measure_caches_the_plan(tmp_path, monkeypatch):
     assert len(calls) == 4
 
 
+def test_plan_cache_is_per_set_of_algorithms(monkeypatch):
+    """A build that gains an algorithm (the version unchanged) measures again instead of reusing
+    a plan measured without it, which names every layer and so would keep it from all of them."""
+    data = small_bytes()
+    before = plans.plan_cache_path(data, 2, "avx2", (0, 0))
+    assert plans.plan_cache_path(data, 2, "avx2", (0, 0)) == before
+    monkeypatch.setattr(plans, "CONVS", [c for c in plans.CONVS if c != "winograd2"])
+    assert plans.plan_cache_path(data, 2, "avx2", (0, 0)) != before
+
+
 def test_load_measure_without_a_writable_cache(tmp_path, monkeypatch):
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")

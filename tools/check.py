@@ -36,7 +36,10 @@ def main(argv: list[str] | None = None) -> int:
         "--tolerance", type=float, help="max abs error allowed (default 1e-5 im2col, 1e-4 others)"
     )
     parser.add_argument(
-        "--conv", nargs="+", default=["im2col", "winograd4", "winograd6", "auto"], choices=CONVS
+        "--conv",
+        nargs="+",
+        default=["im2col", "winograd2", "winograd4", "winograd6", "auto"],
+        choices=CONVS,
     )
     parser.add_argument("--threads", type=int, help="engine threads (default: all cores)")
     args = parser.parse_args(argv)

@@ -5,9 +5,9 @@
  * includes it defines both macros:
  *   PYD_GEMM_UKERNEL(isa, function, mr, nr)  a GEMM micro-kernel; mr x nr is its register tile
  *                                            (output pixels x output channels)
- *   PYD_WINO_TRANSFORMS(isa, suffix)         the Winograd F(4,3) and F(6,3) input, output and
- *                                            kernel transforms
- *                                            pyd_wino{4,6}_{input,output,weights}__suffix
+ *   PYD_WINO_TRANSFORMS(isa, suffix)         the Winograd F(2,3), F(4,3) and F(6,3) input,
+ *                                            output and kernel transforms
+ *                                            pyd_wino{2,4,6}_{input,output,weights}__suffix
  * isa is a pydnet_isa value without its prefix. An ISA without transforms uses the portable ones.
  */
 PYD_GEMM_UKERNEL(SCALAR, pyd_f32_gemm_ukernel_8x8__scalar, 8, 8)

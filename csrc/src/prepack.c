@@ -10,7 +10,7 @@
 #include "prepack.h"
 
 /* The algorithm of a layer. Stride-2 layers use im2col.
- * The automatic rule comes from per-layer measurements of the three algorithms on this engine
+ * The automatic rule comes from per-layer measurements of the algorithms on this engine
  * (tools/profile.py with $PYDNET_CONV, 2 threads, AVX-512, 256x512 input): Winograd needs enough
  * tiles to amortise its transforms, and its transformed weights take 4x (F(4,3)) or 7x (F(6,3))
  * the memory (in the workspace, while the layer runs: a pass transforms them). Maps under 16
