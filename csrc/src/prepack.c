@@ -24,8 +24,8 @@
  * weights (then kept from the load); F(6,3) at 32 and Winograd at 8 a side gained at most 1-3%
  * there, for 1.7 and 4.1 MB more.
  * F(2,3) (16 floats a kernel instead of 36, and tiles enough for the micro-kernel's rows) takes
- * the 8-a-side maps (conv5b and the level-5 decoder) on AVX2: on the Zen 3 EPYC each of those
- * layers took 0.76-0.85x its im2col time on one and on two threads (tools/profile.py, 6
+ * the 8-a-side maps (conv5b and the level-5 decoder) on AVX2: on the Zen 3 EPYC those layers
+ * took 0.66-0.82x their im2col time on one thread and 0.81-1.00x on two (tools/profile.py, 6
  * alternating rounds), and F(4,3) 1.02-1.13x F(2,3)'s on one thread, 1.18-1.28x on two; on the
  * 4-a-side maps F(2,3) took 1.2-1.4x im2col's time, and on 16 a side 1.09-1.36x F(4,3)'s. Not
  * measured on the other ISAs, which keep im2col there.
