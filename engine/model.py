@@ -546,10 +546,9 @@ def load(
     lacks raises UnsupportedError); None reads $PYDNET_ISA, else "auto". conv: the algorithm of
     the stride-1 convolutions, "auto" (per layer by map size), "im2col", "winograd" (F(6,3) or
     F(4,3) by size), "winograd2", "winograd4" or "winograd6"; None reads $PYDNET_CONV, else
-    "auto". plan:
-    per-layer algorithms, overriding conv for the layers it names: a Model's .plan, or
-    "measure" for the fastest on this machine (measured once, a few seconds, then cached per
-    weights, CPU, isa and threads; see pydnet_engine.plans)."""
+    "auto". plan: per-layer algorithms, overriding conv for the layers it names: a Model's
+    .plan, or "measure" for the fastest on this machine (measured once, a few seconds, then
+    cached per weights, CPU, isa and threads; see pydnet_engine.plans)."""
     if not isinstance(path, (str, os.PathLike)):
         raise InvalidInputError(f"path must be a str or os.PathLike, got {type(path).__name__}")
     encoded = os.fsencode(path)

@@ -5,10 +5,9 @@ A plan is a string of ``name=algorithm`` and ``chain=rows<n>`` entries (see pydn
 in pydnet.h). The cache holds one small text file per weights, CPU, ISA, thread count, network
 size, library version and set of algorithms (a build with a new algorithm measures again: a plan
 names every layer, so an older one would keep it from every layer): ``plans/<key>.txt`` in the
-model cache folder (``$PYDNET_CACHE``, see
-pydnet_engine.files.cache_dir). A cached plan that the library refuses (a damaged file) is
-measured again; a cache that cannot be written costs a new measurement on the next load, nothing
-else.
+model cache folder (``$PYDNET_CACHE``, see pydnet_engine.files.cache_dir). A cached plan that
+the library refuses (a damaged file) is measured again; a cache that cannot be written costs a
+new measurement on the next load, nothing else.
 """
 
 from __future__ import annotations

@@ -256,8 +256,7 @@ PYDNET_API const char *pydnet_isa_name(int32_t isa);
 PYDNET_API const char *pydnet_version(void);
 
 /* A static name for a pydnet_conv: "auto", "im2col", "winograd", "winograd4", "winograd6",
- * "winograd2";
- * "unknown" past the last. */
+ * "winograd2"; "unknown" past the last. */
 PYDNET_API const char *pydnet_conv_name(int32_t conv);
 
 /* Creates a workspace for inference on `model`: the scratch memory of one inference at a time.

@@ -1,9 +1,8 @@
 /* 3x3 stride-1 convolution by Winograd F(2x2, 3x3), F(4x4, 3x3) or F(6x6, 3x3), fused per block
  * of tiles: transform the input of a block of nt tiles (a linear tile index that crosses tile
- * rows), run
- * one GEMM per frequency on the conv micro-kernels ([nt][cin] x [cin][cout], its rows a tile
- * apart in the tile-major buffers), and inverse-transform with bias and activation straight into
- * the output. A block's transformed input and GEMM output stay in L2; the whole layer's
+ * rows), run one GEMM per frequency on the conv micro-kernels ([nt][cin] x [cin][cout], its rows
+ * a tile apart in the tile-major buffers), and inverse-transform with bias and activation
+ * straight into the output. A block's transformed input and GEMM output stay in L2; the whole layer's
  * transformed input is never materialised (../shared/notes/conv3x3.md). */
 #include <string.h>
 

@@ -15,7 +15,7 @@
  * tiles to amortise its transforms, and its transformed weights take 4x (F(4,3)) or 7x (F(6,3))
  * the memory (in the workspace, while the layer runs: a pass transforms them). Maps under 16
  * pixels a side (at the model's nominal input) keep im2col (at 8 F(4,3) was no faster, and 4x
- * larger); F(4,3) is fastest from 16 to 64 a side (at 16, since the transforms
+ * larger; but F(2,3) below); F(4,3) is fastest from 16 to 64 a side (at 16, since the transforms
  * handle partial channel vectors with masked moves, 11% less time for a whole level-3 pass on one
  * thread and 12% on two, in alternating runs), F(6,3) (fewer, larger tiles) by a few percent from
  * 128. With AVX2 (8 lanes) F(6,3) wins from 64 a side: on a Zen 3 EPYC, F(6,3) on the 64x128 maps

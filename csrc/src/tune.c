@@ -139,8 +139,8 @@ static int rule_algorithm(const char *rule, const char *name) {
         if ((at == rule || at[-1] == ',') && at[n] == '=') {
             const char *value = at + n + 1;
             for (int a = 1; a < ALGORITHMS; a++) {
-                const char *n = pydnet_conv_name(algorithm_conv[a]);
-                if (strncmp(value, n, strlen(n)) == 0) {
+                const char *algorithm = pydnet_conv_name(algorithm_conv[a]);
+                if (strncmp(value, algorithm, strlen(algorithm)) == 0) {
                     return a;
                 }
             }
