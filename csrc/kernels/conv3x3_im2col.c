@@ -220,10 +220,16 @@ size_t pyd_conv3x3_job_init(pyd_conv3x3_job *job, int threads) {
     } else {
         /* Panels of whole tiles, at least four per thread where the layer is large enough
          * (rounded down: 10 tiles in panels of 2 gave 3 panels to one thread and 2 to the
-         * other). */
+         * other). But as large as the scratch holds on one thread, which has nothing to
+         * balance, and where the weights outweigh the patches (no more output channels than
+         * pixels: the 4x8 and 8x16 maps), since every panel streams all the weights; the
+         * threads then split the output channels instead (groups, below). One thread of level 3
+         * on a Zen 3: conv6a, conv6b and L6.estimator.disp3 took 0.90-0.92x their time. */
         const size_t tiles = div_up(pixels, mr);
-        size_t per_panel = tiles / (4 * (size_t)threads);
         const size_t cap = tiles_per_panel_max(k, mr);
+        size_t per_panel = threads == 1 || blocks * job->ukernel->nr >= pixels
+                               ? cap
+                               : tiles / (4 * (size_t)threads);
         per_panel = per_panel < 1 ? 1 : per_panel > cap ? cap : per_panel;
         job->panel_pixels = per_panel * mr;
         job->head_panels = tasks = div_up(tiles, per_panel);
