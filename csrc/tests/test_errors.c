@@ -877,6 +877,136 @@ static void test_frame_arguments(void) {
     free(out);
 }
 
+static pydnet_model *load_arch(const char *name, int32_t threads, const char *plan) {
+    gen_arch a;
+    gen_arch_by_name(name, &a);
+    size_t size = 0;
+    uint8_t *file = gen_weights(&a, 1, GEN_LAYOUT_CANONICAL, &size);
+    pydnet_options options;
+    pydnet_options_init(&options);
+    options.threads = threads;
+    options.plan = plan;
+    pydnet_model *model = NULL;
+    pydnet_error error;
+    CHECK_OK(pydnet_load_from_memory(file, size, &options, &model, &error), &error);
+    free(file);
+    return model;
+}
+
+/* Whether `error` is the refusal of a frame with a value that is not finite in row `row`, and
+ * `out` (n floats) still holds the sentinel it was filled with. */
+static int refused_at(pydnet_status status, const pydnet_error *error, int32_t row,
+                      const float *out, size_t n, float sentinel) {
+    char want[64];
+    snprintf(want, sizeof want, "NaN or infinite value in row %d", (int)row);
+    const size_t len = strlen(error->message), wlen = strlen(want);
+    int untouched = 1;
+    for (size_t i = 0; i < n; i++) {
+        untouched &= out[i] == sentinel;
+    }
+    return status == PYDNET_ERROR_INVALID_ARGUMENT && len >= wlen &&
+           strcmp(error->message + len - wlen, want) == 0 && untouched;
+}
+
+/* A NaN or an infinity anywhere in a float frame at the network size (read in place) is refused
+ * naming its row, with the disparity left as it was: corners, edges and the middle, every
+ * channel, every level with an output, both padding conventions, one and two threads, the first
+ * encoder level run layer by layer and band-fused (a plan), through a workspace and a caller's
+ * buffer. After it, the same frame with the value restored infers as a fresh workspace does; one
+ * in a row stride's padding, which no layer reads, is no error. */
+static void test_nonfinite_frames(void) {
+    const int32_t h = 64, w = 128;
+    const size_t n = (size_t)h * w * 3, pixels = (size_t)h * w;
+    const char *archs[] = {"small", "small_tf", "small_conv"};
+    const char *plans[] = {NULL, "pyramid.conv1=rows4"};
+    const float bad[] = {NAN, INFINITY, -INFINITY};
+    const int32_t where[][3] = {{0, 0, 0},      {0, w - 1, 2},  {h - 1, 0, 1},  {h - 1, w - 1, 2},
+                                {0, w / 2, 1},  {h / 2, 0, 0},  {h / 2, w - 1, 2}, {h - 1, 61, 1},
+                                {h / 2, 77, 1}, {1, 1, 2},      {h - 2, w - 2, 0}, {13, 100, 1},
+                                {37, 3, 2},     {50, 126, 0}};
+    const size_t count = sizeof where / sizeof where[0];
+    float *image = xmalloc(n * sizeof(float));
+    const int64_t padded_row = (int64_t)w * 3 + 5; /* floats */
+    float *padded = xmalloc((size_t)h * (size_t)padded_row * sizeof(float));
+    float *out = xmalloc(pixels * sizeof(float)), *want = xmalloc(pixels * sizeof(float));
+    for (size_t i = 0; i < n; i++) {
+        image[i] = (float)((i * 7919u) % 1000u) / 1000.0f;
+    }
+    for (size_t a = 0; a < sizeof archs / sizeof archs[0]; a++) {
+        for (int32_t threads = 1; threads <= 2; threads++) {
+            for (size_t q = 0; q < sizeof plans / sizeof plans[0]; q++) {
+                pydnet_model *model = load_arch(archs[a], threads, plans[q]);
+                pydnet_workspace *ws = NULL;
+                pydnet_error error;
+                if (model == NULL || !CHECK_OK(pydnet_workspace_create(model, &ws, &error), &error)) {
+                    pydnet_free(model);
+                    continue;
+                }
+                pydnet_info info;
+                CHECK_OK(pydnet_get_info(model, &info), &error);
+                const size_t need = pydnet_workspace_size(model, 1, h, w);
+                uint8_t *buffer = xmalloc(need);
+                const pydnet_frame frame = {image, h, w, 0, PYDNET_FORMAT_RGB_F32};
+                for (size_t k = 0; k < count; k++) {
+                    const int32_t y = where[k][0], x = where[k][1], c = where[k][2];
+                    const int32_t level = 1 + (int32_t)(k % (size_t)info.output_levels);
+                    const size_t at = ((size_t)y * (size_t)w + (size_t)x) * 3 + (size_t)c;
+                    const float kept = image[at];
+                    image[at] = bad[k % 3];
+                    for (size_t i = 0; i < pixels; i++) {
+                        out[i] = 7.0f;
+                    }
+                    pydnet_status s = pydnet_infer_frame(model, ws, &frame, 0, 0, level, out, h, w,
+                                                         &error);
+                    int ok = CHECK(refused_at(s, &error, y, out, pixels, 7.0f));
+                    s = pydnet_infer_frame_in_buffer(model, buffer, need, &frame, 0, 0, level, out,
+                                                     h, w, &error);
+                    ok &= CHECK(refused_at(s, &error, y, out, pixels, 7.0f));
+                    image[at] = kept;
+                    ok &= CHECK_OK(pydnet_infer_frame(model, ws, &frame, 0, 0, level, out, h, w,
+                                                      &error),
+                                   &error);
+                    pydnet_workspace *fresh = NULL;
+                    ok &= CHECK_OK(pydnet_workspace_create(model, &fresh, &error), &error);
+                    ok &= CHECK_OK(pydnet_infer_frame(model, fresh, &frame, 0, 0, level, want, h,
+                                                      w, &error),
+                                   &error);
+                    pydnet_workspace_free(fresh);
+                    ok &= CHECK(memcmp(out, want, pixels * sizeof(float)) == 0);
+                    if (!ok) {
+                        fprintf(stderr, "      (%s, %d threads, plan %s, value %g at (%d, %d, %d), "
+                                        "level %d)\n",
+                                archs[a], (int)threads, plans[q] ? plans[q] : "none",
+                                (double)bad[k % 3], (int)y, (int)x, (int)c, (int)level);
+                    }
+                }
+                /* The row stride's padding, NaN, is not read: the dense frame's output. */
+                for (int32_t y = 0; y < h; y++) {
+                    memcpy(padded + (size_t)y * (size_t)padded_row, image + (size_t)y * w * 3,
+                           (size_t)w * 3 * sizeof(float));
+                    for (int64_t i = (int64_t)w * 3; i < padded_row; i++) {
+                        padded[(size_t)y * (size_t)padded_row + (size_t)i] = NAN;
+                    }
+                }
+                const pydnet_frame strided = {padded, h, w, padded_row * (int64_t)sizeof(float),
+                                              PYDNET_FORMAT_RGB_F32};
+                CHECK_OK(pydnet_infer_frame(model, ws, &frame, 0, 0, 1, want, h, w, &error),
+                         &error);
+                CHECK_OK(pydnet_infer_frame(model, ws, &strided, 0, 0, 1, out, h, w, &error),
+                         &error);
+                CHECK(memcmp(out, want, pixels * sizeof(float)) == 0);
+                free(buffer);
+                pydnet_workspace_free(ws);
+                pydnet_free(model);
+            }
+        }
+    }
+    free(image);
+    free(padded);
+    free(out);
+    free(want);
+}
+
 const test_case error_tests[] = {
     {"bad_files", test_bad_files},
     {"io", test_io_errors},
@@ -885,5 +1015,6 @@ const test_case error_tests[] = {
     {"small_functions", test_small_functions},
     {"infer_arguments", test_infer_arguments},
     {"frame_arguments", test_frame_arguments},
+    {"nonfinite_frames", test_nonfinite_frames},
     {NULL, NULL},
 };
