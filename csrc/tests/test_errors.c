@@ -938,7 +938,8 @@ static void test_nonfinite_frames(void) {
                 pydnet_model *model = load_arch(archs[a], threads, plans[q]);
                 pydnet_workspace *ws = NULL;
                 pydnet_error error;
-                if (model == NULL || !CHECK_OK(pydnet_workspace_create(model, &ws, &error), &error)) {
+                if (model == NULL ||
+                    !CHECK_OK(pydnet_workspace_create(model, &ws, &error), &error)) {
                     pydnet_free(model);
                     continue;
                 }
