@@ -243,7 +243,8 @@ def test_size_limits_are_the_librarys(model):
 def test_profile_rows(model):
     """The per-layer profile lists the pass outside its layers, then every layer in execution
     order with its output shape and its multiply-accumulates, counted here independently from
-    the architecture."""
+    the architecture: the output level's last layer, on channel 0 alone (the sigmoid head reads
+    nothing else), has an eighth of its layer's."""
     x = random_input(256, 512)
     result = model.profile(x, level=2, repeats=2)
     names = [r["name"] for r in result["layers"]]
@@ -261,7 +262,8 @@ def test_profile_rows(model):
         pixels = (256 >> k) * (512 >> k)
         c = enc[k - 1] + (up if k < 6 else 0)
         for j, d in enumerate(dec):
-            expected[f"L{k}.estimator.disp{j + 3}"] = pixels * 9 * c * d
+            out = 1 if (k, j) == (2, 3) else d
+            expected[f"L{k}.estimator.disp{j + 3}"] = pixels * 9 * c * out
             c = d
         if k > 2:
             expected[f"L{k}.upsampler"] = pixels * 4 * 8 * up
@@ -269,6 +271,8 @@ def test_profile_rows(model):
     for name, macs in expected.items():
         assert rows[name]["macs"] == macs, name
     assert rows["L2.estimator.disp4"]["shape"] == (64, 128, 64)
+    assert rows["L2.estimator.disp6"]["shape"] == (64, 128, 1)
+    assert rows["L3.estimator.disp6"]["shape"] == (32, 64, 8)
     assert rows["resize"]["shape"] == (256, 512, 1)
     # The 128x256 decoder runs band-fused (its 96-, 64- and 32-channel maps take 25 MB whole),
     # the 64x128 one (6.3 MB) and every other layer one at a time.

@@ -344,13 +344,21 @@ def test_profile_takes_the_algorithm_and_the_plan(weights):
         table = result.stdout.split("\n")[2:]
         return {r.split()[0]: r.split()[1] for r in table if ".conv" in r or ".estimator." in r}
 
+    def output_level_last(kernels: dict[str, str]) -> str:
+        # level 3's disp6: channel 0 alone, by dot products, whatever the algorithm (the head
+        # reads nothing else)
+        return kernels.pop("L3.estimator.disp6")
+
     kernels = rows("--conv", "winograd4")
+    assert output_level_last(kernels) == "channel"
     assert {k for n, k in kernels.items() if not n.endswith("a")} == {"winograd"}
     assert {k for n, k in kernels.items() if n.startswith("pyramid.") and n.endswith("a")} == {
         "im2col"
     }
-    assert set(rows("--conv", "im2col").values()) == {"im2col"}
+    im2col = rows("--conv", "im2col")
+    assert output_level_last(im2col) == "channel" and set(im2col.values()) == {"im2col"}
     planned = rows("--conv", "im2col", "--plan", "L3.estimator.disp4=winograd4")
+    assert output_level_last(planned) == "channel"
     assert planned.pop("L3.estimator.disp4") == "winograd"
     assert set(planned.values()) == {"im2col"}
     bad = subprocess.run(

@@ -1212,6 +1212,97 @@ def test_each_layer_runs_the_kernel_that_pads_its_channels_least(isa):
     assert chosen >= 24
 
 
+# The convolution to one channel (the output level's disp6 under a sigmoid or relu head): every
+# ISA's row function, against the float64 reference of channel 0, with the direct tolerance.
+# Widths around the AVX2 and NEON functions' 8 pixels a call, channel counts whose 3 * cin is and
+# is not a multiple of 8 and 4, and sub-maps whose pad_top leaves rows of the patch out (a band).
+CHANNEL0_ISAS = ["scalar", "avx2", "avx512", "neon"]
+CHANNEL0_CASES = [
+    # h, w, cin, pad_top, out_h, out_stride
+    (1, 1, 1, 1, 1, 1),
+    (3, 2, 3, 1, 3, 1),
+    (4, 7, 2, 1, 4, 1),
+    (5, 8, 32, 1, 5, 1),
+    (6, 9, 5, 1, 6, 3),
+    (2, 17, 32, 1, 2, 1),
+    (7, 26, 13, 1, 7, 2),
+    (9, 33, 32, 1, 9, 1),
+    (4, 40, 8, 0, 2, 1),  # a band: no padding row above, the last output row's patch inside
+    (6, 12, 24, 2, 5, 1),  # a band starting two rows above its first input row
+]
+
+
+def _isa_code(name: str) -> int:
+    return {"scalar": 1, "avx2": 2, "avx512": 3, "neon": 4}[name]
+
+
+@pytest.mark.parametrize("threads", [1, 3])
+@pytest.mark.parametrize(
+    "case", CHANNEL0_CASES, ids=[f"{c[0]}x{c[1]}x{c[2]}" for c in CHANNEL0_CASES]
+)
+@pytest.mark.parametrize("isa", CHANNEL0_ISAS)
+def test_conv3x3_channel0(isa, case, threads):
+    if not lib.pyd_isa_supported(_isa_code(isa)):
+        pytest.skip(f"this CPU or build has no {isa}")
+    h, w, cin, pad_top, out_h, out_stride = case
+    rng = np.random.default_rng(h * 1000 + w * 10 + cin)
+    x = rng.standard_normal((h, w, cin)).astype(np.float32)
+    weights = rng.standard_normal((8, cin, 3, 3)).astype(np.float32)  # channel 0 of eight
+    bias = rng.standard_normal(8).astype(np.float32)
+    ref, absref = conv3x3_ref(x, weights[:1], bias[:1], 1, pad_top, 1, out_h, w)
+    shape = ffi.new("pyd_conv3x3_shape *")
+    shape.in_height, shape.in_width, shape.in_channels, shape.in_stride = h, w, cin, cin
+    shape.out_height, shape.out_width, shape.out_channels, shape.out_stride = (
+        out_h,
+        w,
+        1,
+        out_stride,
+    )
+    shape.stride, shape.pad_top, shape.pad_left = 1, pad_top, 1
+    tail = 5
+    out = sentinel_buffer(out_h * w * out_stride + tail)
+    x_before = x.copy()
+    status = lib.pyd_conv3x3_channel0_run(
+        _isa_code(isa), shape, fptr(x), fptr(weights), fptr(bias), fptr(out), threads
+    )
+    assert status == 0
+    assert np.array_equal(x, x_before), "input modified"
+    body = out[: out_h * w * out_stride].reshape(out_h, w, out_stride)
+    assert is_sentinel(body[:, :, 1:]).all(), "wrote between the output pixels"
+    assert is_sentinel(out[out_h * w * out_stride :]).all(), "wrote past the output"
+    assert_close(body[:, :, :1], ref, dot_tolerance(absref, 9 * cin), f"channel 0 on {isa}")
+
+
+def test_conv3x3_channel0_refuses_what_it_cannot_run():
+    x = np.zeros((4, 4, 8), np.float32)
+    weights, bias, out = (
+        np.zeros((1, 8, 3, 3), np.float32),
+        np.zeros(1, np.float32),
+        np.zeros(16, np.float32),
+    )
+
+    def run(**fields) -> int:
+        shape = ffi.new("pyd_conv3x3_shape *")
+        shape.in_height, shape.in_width, shape.in_channels, shape.in_stride = 4, 4, 8, 8
+        shape.out_height, shape.out_width, shape.out_channels, shape.out_stride = 4, 4, 1, 1
+        shape.stride, shape.pad_top, shape.pad_left = 1, 1, 1
+        for key, value in fields.items():
+            setattr(shape, key, value)
+        return lib.pyd_conv3x3_channel0_run(
+            1, shape, fptr(x), fptr(weights), fptr(bias), fptr(out), 1
+        )
+
+    assert run() == 0
+    for bad in (
+        {"stride": 2},
+        {"in_stride": 9},
+        {"out_channels": 2},
+        {"activation": LEAKY},
+        {"in_format": 1},
+    ):
+        assert run(**bad) == -1, bad
+
+
 # Every function of the kernels' cffi region, in either build, and the tests that cover it.
 COVERED = {
     "pyd_conv3x3_run": "test_conv3x3_sweep",
@@ -1225,6 +1316,7 @@ COVERED = {
     "pyd_deconv2x2_pack_weights": "test_deconv2x2_pack_weights_layout",
     "pyd_deconv2x2s2_run": "test_deconv2x2s2_sweep",
     "pyd_conv3x3_winograd_run": "test_winograd_sweep",
+    "pyd_conv3x3_channel0_run": "test_conv3x3_channel0",
     "pyd_deconv2x2s2": "test_deconv2x2s2_sweep",
     "pyd_resize_bilinear": "test_resize_bilinear",
     "pyd_sigmoid_head": "test_sigmoid_head",

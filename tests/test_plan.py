@@ -37,8 +37,15 @@ def parse(plan: str) -> dict[str, str]:
     return dict(entries)
 
 
+# A level's last decoder layer at the output level of a sigmoid or relu head: channel 0 alone, by
+# dot products (the head reads nothing else), whatever the layer's algorithm; that algorithm
+# runs where all its channels are needed (a deeper level's upsampler, a layer hook).
+CHANNEL0 = "channel 0 direct"
+
+
 def profiled_algorithms(model, size=(256, 512)) -> dict[str, str]:
-    """Each conv row's algorithm as the profile (the forward pass itself) reports it."""
+    """Each conv row's algorithm as the profile (the forward pass itself) reports it, at level 1:
+    all but L1.estimator.disp6, which runs on channel 0 alone (CHANNEL0)."""
     x = random_input(*size, seed=1)
     rows = model.profile(x, level=1, repeats=1)["layers"]
     out = {}
@@ -55,7 +62,10 @@ def test_plan_names_every_conv_layer_as_the_pass_runs_it(conv):
     plan = parse(model.plan)
     # 6 levels: 12 encoder layers and 4 decoder layers a level.
     assert len(plan) == 12 + 24
-    assert plan == profiled_algorithms(model)
+    assert plan == {**profiled_algorithms(model), "L1.estimator.disp6": plan["L1.estimator.disp6"]}
+    rows = model.profile(random_input(64, 128), level=1, repeats=1)["layers"]
+    (last,) = [r["kernel"] for r in rows if r["name"] == "L1.estimator.disp6"]
+    assert last.startswith(CHANNEL0 + " dot3x3__"), last
     stride2 = {f"pyramid.conv{i}a" for i in range(1, 7)}
     assert {plan[n] for n in stride2} == {"im2col"}
     if conv != "auto":
@@ -93,7 +103,8 @@ def test_mixed_plan_matches_reference(padding, resize, size):
     )
     ran = profiled_algorithms(model, size)
     for name, algorithm in parse(MIXED).items():
-        assert ran[name] == algorithm, name
+        if name != "L1.estimator.disp6":  # channel 0 alone at level 1 (CHANNEL0)
+            assert ran[name] == algorithm, name
     assert ran["L4.estimator.disp3"] == "im2col"  # not in the plan: conv
     net = ref.load_weights_bytes(model_bytes(padding, resize)).double()
     x = random_input(*size, seed=4)
@@ -240,8 +251,8 @@ def winograd_weight_bytes(model) -> dict[str, int]:
             cin = c
     sizes = {}
     for name, algorithm in algorithms.items():
-        if not algorithm.startswith("winograd"):
-            continue
+        if not algorithm.startswith("winograd") or kernels[name].startswith(CHANNEL0):
+            continue  # L1.estimator.disp6 at level 1: channel 0 alone, nothing transformed
         alpha = int(algorithm[-1]) + 2
         (nr,) = [n for kernel, n in widths.items() if kernel in kernels[name]]
         cin, cout = channels[name]
@@ -256,7 +267,8 @@ def fullest_step_bytes(
     """The bytes of the maps live at the fullest step of a layer-by-layer pass (the encoder,
     then the decoders from the top level down to `level`), and of all its maps together. A map
     lives from the step that writes it to the last that reads it; the frame is read in place;
-    a Winograd layer's transformed weights (`weights`, by layer name) live during its step."""
+    a Winograd layer's transformed weights (`weights`, by layer name) live during its step. The
+    output level's last layer writes channel 0 alone and transforms nothing (CHANNEL0)."""
     levels = info.num_levels
     maps: dict[str, int] = {}
     steps: list[tuple[str, ...]] = []  # the maps each step reads and writes
@@ -283,8 +295,10 @@ def fullest_step_bytes(
     for k in range(levels, level - 1, -1):
         source = f"concat{k}"
         for j, c in enumerate(info.decoder_channels):
-            maps[f"L{k}.{j}"] = size(c, k)
-            steps.append((source, f"L{k}.{j}", *transformed(f"L{k}.estimator.disp{j + 3}")))
+            one = k == level and j == 3
+            maps[f"L{k}.{j}"] = size(1 if one else c, k)
+            name = f"L{k}.estimator.disp{j + 3}"
+            steps.append((source, f"L{k}.{j}", *(() if one else transformed(name))))
             source = f"L{k}.{j}"
         if k > level:
             steps.append((source, f"concat{k - 1}"))  # the upsampler, beside the features
@@ -316,8 +330,9 @@ def test_buffers_that_never_live_together_share_the_workspace(level):
         sizes[threads] = lib.pydnet_workspace_size(model._handle, level, 0, 0)
     weights = winograd_weight_bytes(model)
     # the rule's Winograd layers at 256x512: conv1b-conv4b and the decoders of levels 1-4, and
-    # with AVX2 conv5b and the level-5 decoder (F(2,3), prepack.c)
-    assert len(weights) == (25 if model.isa == "avx2" else 20)
+    # with AVX2 conv5b and the level-5 decoder (F(2,3), prepack.c); L1.estimator.disp6 runs on
+    # channel 0 alone in the level-1 profile that shows them
+    assert len(weights) == (24 if model.isa == "avx2" else 19)
     fullest, every = fullest_step_bytes(model.info, level, 256, 512, weights)
     scratch = 2 * (sizes[2] - sizes[1])  # both threads' shares
     assert scratch > 0
@@ -367,10 +382,12 @@ def test_measured_plan_is_a_valid_plan_of_every_stride1_layer():
     status, plan, _ = measure(data, rounds=2, threads=2)
     assert status == lib.PYDNET_OK
     entries = parse(plan)
-    # SMALL: 2 levels, conv{1,2}b and 4 decoder layers a level; stride-2 layers are not listed.
+    # SMALL: 2 levels, conv{1,2}b and 4 decoder layers a level; stride-2 layers are not listed,
+    # nor L1.estimator.disp6, which a level-1 pass runs on channel 0 alone (CHANNEL0), whatever
+    # its algorithm: the rule's stays.
     assert set(entries) == {"pyramid.conv1b", "pyramid.conv2b"} | {
         f"L{k}.estimator.disp{j}" for k in (1, 2) for j in range(3, 7)
-    }
+    } - {"L1.estimator.disp6"}
     assert set(entries.values()) <= set(ALGORITHMS)
     model = pydnet_engine.load_bytes(data, threads=2, plan=plan)
     assert {k: v for k, v in parse(model.plan).items() if k in entries} == entries

@@ -230,7 +230,9 @@ PYDNET_API size_t pydnet_get_plan(const pydnet_model *model, char *plan, size_t 
  * and ISA) once for each algorithm, times every layer of level-1 passes on a net_height x
  * net_width input (0, 0: the nominal size) in `rounds` alternating rounds (1..100; each a few
  * passes a model), and writes into `plan` (plan_size bytes, at least PYDNET_PLAN_SIZE) the
- * fastest algorithm of every stride-1 layer that a level-1 pass runs; then, with those, times
+ * fastest algorithm of every stride-1 layer that a level-1 pass runs by one (not L1's last layer
+ * under a sigmoid or relu head: a pass computes its channel 0 alone, by dot products, at its
+ * output level); then, with those, times
  * every chain that the pass runs band-fused with up to four band heights (the rule's among
  * them) and adds the fastest. A candidate replaces the library's own rule only if it is 3%
  * faster in most rounds and fastest over all of them (noise flips a plain minimum). Holds the
@@ -283,7 +285,8 @@ PYDNET_API pydnet_status pydnet_infer(const pydnet_model *model, pydnet_workspac
 /* pydnet_infer, calling `hook` (if not NULL) with every layer's output as soon as it is computed,
  * in execution order. For checking against a reference; `hook` must not call into the model.
  * With a hook every layer's output is a whole map, so the pass runs layer by layer instead of
- * band-fused (same results within rounding) in a workspace larger than pydnet_workspace_size. */
+ * band-fused, and the output level's last layer computes all its channels, not channel 0 alone
+ * (same results within rounding), in a workspace larger than pydnet_workspace_size. */
 PYDNET_API pydnet_status pydnet_infer_with_hook(const pydnet_model *model,
                                                 pydnet_workspace *workspace, const float *image,
                                                 int32_t height, int32_t width, int32_t level,

@@ -13,9 +13,11 @@
 static const pyd_gemm_ukernel ukernels[] = {
 #define PYD_GEMM_UKERNEL(isa, fn, mr, nr) {PYDNET_ISA_##isa, #fn, fn, mr, nr},
 #define PYD_WINO_TRANSFORMS(isa, suffix)
+#define PYD_DOT3X3(isa, suffix)
 #include "kernels.inc"
 #undef PYD_GEMM_UKERNEL
 #undef PYD_WINO_TRANSFORMS
+#undef PYD_DOT3X3
 };
 
 static const pyd_wino_transforms wino_transforms[] = {
@@ -27,13 +29,26 @@ static const pyd_wino_transforms wino_transforms[] = {
      pyd_wino4_weights__##suffix},                                                                \
     {PYDNET_ISA_##isa, 6, pyd_wino6_input__##suffix, pyd_wino6_output__##suffix,                  \
      pyd_wino6_weights__##suffix},
+#define PYD_DOT3X3(isa, suffix)
 #include "kernels.inc"
 #undef PYD_GEMM_UKERNEL
 #undef PYD_WINO_TRANSFORMS
+#undef PYD_DOT3X3
+};
+
+static const pyd_dot3x3 dot3x3s[] = {
+#define PYD_GEMM_UKERNEL(isa, fn, mr, nr)
+#define PYD_WINO_TRANSFORMS(isa, suffix)
+#define PYD_DOT3X3(isa, suffix) {PYDNET_ISA_##isa, "pyd_dot3x3__" #suffix, pyd_dot3x3__##suffix},
+#include "kernels.inc"
+#undef PYD_GEMM_UKERNEL
+#undef PYD_WINO_TRANSFORMS
+#undef PYD_DOT3X3
 };
 
 #define UKERNEL_COUNT ((int32_t)(sizeof ukernels / sizeof ukernels[0]))
 #define WINO_COUNT (sizeof wino_transforms / sizeof wino_transforms[0])
+#define DOT3X3_COUNT (sizeof dot3x3s / sizeof dot3x3s[0])
 
 int32_t pyd_gemm_ukernel_count(void) { return UKERNEL_COUNT; }
 
@@ -161,6 +176,20 @@ const pyd_wino_transforms *pyd_select_winograd(int32_t isa, int32_t m) {
         }
         if (t->isa == PYDNET_ISA_SCALAR) {
             portable = t;
+        }
+    }
+    return portable;
+}
+
+const pyd_dot3x3 *pyd_select_dot3x3(int32_t isa) {
+    const int32_t want = isa == PYDNET_ISA_AVX512 ? PYDNET_ISA_AVX2 : isa;
+    const pyd_dot3x3 *portable = NULL;
+    for (size_t i = 0; i < DOT3X3_COUNT; i++) {
+        if (dot3x3s[i].isa == want) {
+            return &dot3x3s[i];
+        }
+        if (dot3x3s[i].isa == PYDNET_ISA_SCALAR) {
+            portable = &dot3x3s[i];
         }
     }
     return portable;

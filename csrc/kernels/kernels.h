@@ -107,6 +107,13 @@ void pyd_sigmoid_head(const float *input, int32_t height, int32_t width, int32_t
 /* out = scale * max(input channel 0, 0): the PyDNet2 head (PYDNET_FLAG_RELU_HEAD). */
 void pyd_relu_head(const float *input, int32_t height, int32_t width, int32_t in_stride,
                    float scale, float *output, int32_t threads);
+/* The 3x3 convolution to one output channel (conv3x3_channel0.c) with the row function of `isa`
+ * (a pydnet_isa), packing channel 0 of the PyTorch-layout weights first: output channel 0 of the
+ * convolution, no activation, stride 1, float input with in_stride == in_channels. Returns 0, or
+ * -1 if the ISA cannot run here, the shape is not one of those, or memory ran out. For tests. */
+int32_t pyd_conv3x3_channel0_run(int32_t isa, const pyd_conv3x3_shape *shape, const float *input,
+                                 const float *weights_oihw, const float *bias, float *output,
+                                 int32_t threads);
 /* PYDNET_KERNELS_CDEF_END */
 
 /* GEMM micro-kernel contract (see pyd_gemm_ukernel_run): one MR x NR register tile. */
@@ -148,6 +155,18 @@ typedef struct pyd_wino_transforms {
     pyd_wino_weights_fn *weights;
 } pyd_wino_transforms;
 
+/* One output row of the 3x3 convolution to one channel: out[p * out_stride] = bias + the sum
+ * over r < nrows of the dot product of rows[r] + p * cin and weights[r], 3 * cin floats each (an
+ * input row's three taps of pixel p, channels-last), for p < n. */
+typedef void pyd_dot3x3_fn(const float *const *rows, const float *const *weights, size_t nrows,
+                           size_t cin, size_t n, float bias, float *out, size_t out_stride);
+
+typedef struct pyd_dot3x3 {
+    int32_t isa;            /* a pydnet_isa */
+    const char *name;       /* e.g. "pyd_dot3x3__avx2" */
+    pyd_dot3x3_fn *row;
+} pyd_dot3x3;
+
 #define PYD_GEMM_UKERNEL(isa, fn, mr, nr) pyd_gemm_ukernel_fn fn;
 #define PYD_WINO_TRANSFORMS(isa, suffix)                                                          \
     pyd_wino_input_fn pyd_wino2_input__##suffix, pyd_wino4_input__##suffix,                       \
@@ -156,9 +175,11 @@ typedef struct pyd_wino_transforms {
         pyd_wino6_output__##suffix;                                                               \
     pyd_wino_weights_fn pyd_wino2_weights__##suffix, pyd_wino4_weights__##suffix,                 \
         pyd_wino6_weights__##suffix;
+#define PYD_DOT3X3(isa, suffix) pyd_dot3x3_fn pyd_dot3x3__##suffix;
 #include "kernels.inc"
 #undef PYD_GEMM_UKERNEL
 #undef PYD_WINO_TRANSFORMS
+#undef PYD_DOT3X3
 
 /* The kernel tables of this build, built from kernels.inc (dispatch.c). The loader resolves each
  * layer's kernels through these once; the forward pass calls the pointers.
@@ -170,6 +191,9 @@ const pyd_gemm_ukernel *pyd_select_gemm(int32_t isa, int32_t out_channels);
 /* The Winograd F(m, 3) transforms of the ISA (the portable ones if it has none); m is 2, 4 or
  * 6. */
 const pyd_wino_transforms *pyd_select_winograd(int32_t isa, int32_t m);
+/* The row function of the 3x3 convolution to one channel for the ISA (AVX-512: AVX2's; the
+ * portable one if it has none). */
+const pyd_dot3x3 *pyd_select_dot3x3(int32_t isa);
 /* The best ISA this CPU supports. */
 int32_t pyd_best_isa(void);
 
@@ -260,6 +284,31 @@ typedef struct pyd_wino_job {
 } pyd_wino_job;
 size_t pyd_wino_job_init(pyd_wino_job *job, int threads);
 void pyd_wino_task(void *job, uint32_t thread, size_t task);
+
+/* The 3x3 convolution to one output channel (conv3x3_channel0.c): at a pass's output level, a
+ * sigmoid or relu head reads channel 0 of the level's last layer (disp6) and nothing reads its
+ * other channels, so the pass computes that one alone, by direct dot products, where a GEMM or
+ * Winograd would compute all eight (in vector lanes that one channel cannot fill). Weights:
+ * channel 0's [ky][kx][ci] (9 * cin floats), then its bias. Stride 1, no activation, float input
+ * with in_stride == in_channels (a pixel's channels, then the next pixel's), out_channels 1;
+ * scratch per thread for an edge pixel's zero-padded patch. A task is an output row. */
+size_t pyd_conv3x3_channel0_packed_floats(int32_t in_channels);
+void pyd_conv3x3_channel0_pack(int32_t in_channels, const float *weights_oihw, const float *bias,
+                               float *packed);
+size_t pyd_conv3x3_channel0_scratch_floats(int32_t in_channels);
+
+typedef struct pyd_channel0_job {
+    const pyd_conv3x3_shape *shape;
+    const pyd_dot3x3 *dot;
+    const float *input;
+    const float *packed;        /* pyd_conv3x3_channel0_pack */
+    float *output;
+    float *scratch;             /* pyd_conv3x3_channel0_scratch_floats a thread, scratch_stride
+                                   apart */
+    size_t scratch_stride;
+} pyd_channel0_job;
+size_t pyd_channel0_job_init(const pyd_channel0_job *job, int threads);
+void pyd_channel0_task(void *job, uint32_t thread, size_t task);
 
 /* The model's transposed convolution (deconv2x2_gemm.c), a GEMM on a conv micro-kernel (for
  * N = 4 * cout): weights packed as ceil(4 cout / nr) blocks of [cin][nr] then the bias per

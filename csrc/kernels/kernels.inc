@@ -8,14 +8,19 @@
  *   PYD_WINO_TRANSFORMS(isa, suffix)         the Winograd F(2,3), F(4,3) and F(6,3) input,
  *                                            output and kernel transforms
  *                                            pyd_wino{2,4,6}_{input,output,weights}__suffix
- * isa is a pydnet_isa value without its prefix. An ISA without transforms uses the portable ones.
+ *   PYD_DOT3X3(isa, suffix)                  the row function of the 3x3 convolution to one
+ *                                            channel, pyd_dot3x3__suffix
+ * isa is a pydnet_isa value without its prefix. An ISA without transforms uses the portable ones,
+ * and AVX-512 the AVX2 row function (every AVX-512 CPU has AVX2; one channel is no wider).
  */
 PYD_GEMM_UKERNEL(SCALAR, pyd_f32_gemm_ukernel_8x8__scalar, 8, 8)
 PYD_WINO_TRANSFORMS(SCALAR, scalar)
+PYD_DOT3X3(SCALAR, scalar)
 #if defined(__x86_64__) || defined(_M_X64)
 PYD_GEMM_UKERNEL(AVX2, pyd_f32_gemm_ukernel_6x16__avx2, 6, 16)
 PYD_GEMM_UKERNEL(AVX2, pyd_f32_gemm_ukernel_12x8__avx2, 12, 8)
 PYD_WINO_TRANSFORMS(AVX2, avx2)
+PYD_DOT3X3(AVX2, avx2)
 PYD_GEMM_UKERNEL(AVX512, pyd_f32_gemm_ukernel_14x32__avx512, 14, 32)
 PYD_GEMM_UKERNEL(AVX512, pyd_f32_gemm_ukernel_28x16__avx512, 28, 16)
 PYD_WINO_TRANSFORMS(AVX512, avx512)
@@ -23,4 +28,5 @@ PYD_WINO_TRANSFORMS(AVX512, avx512)
 #if defined(__aarch64__)
 PYD_GEMM_UKERNEL(NEON, pyd_f32_gemm_ukernel_8x8__neon, 8, 8)
 PYD_WINO_TRANSFORMS(NEON, neon)
+PYD_DOT3X3(NEON, neon)
 #endif

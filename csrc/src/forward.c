@@ -53,6 +53,7 @@ static float *buffer_at(const run_context *rc, uint64_t offset) {
 typedef union step_job {
     pyd_conv3x3_job conv;
     pyd_wino_job wino;
+    pyd_channel0_job channel0;
     pyd_deconv2x2_job deconv;
     pyd_head_job head;
     pyd_resize_job resize;
@@ -84,6 +85,9 @@ static pyd_conv3x3_shape conv_shape(const run_context *rc, const pyd_step *st) {
  * the compact 3x3 ones in the model: model.h), an im2col layer's as packed. */
 static const float *step_weights(const run_context *rc, const pyd_step *st) {
     const pyd_conv_layer *c = st->conv;
+    if (st->dot != NULL) {
+        return c->channel0;
+    }
     if (c->winograd == NULL) {
         return c->packed;
     }
@@ -101,13 +105,20 @@ static const float *step_weights(const run_context *rc, const pyd_step *st) {
 
 /* Runs layer c with `weights` (step_weights) on shape s (which must outlive the call) from `in`
  * into `out`, on the model's threads. */
-static void run_conv(const run_context *rc, const pyd_conv_layer *c, const float *weights,
+static void run_conv(const run_context *rc, const pyd_step *st, const float *weights,
                      const pyd_conv3x3_shape *s, const void *in, float *out) {
     const pydnet_model *m = rc->model;
+    const pyd_conv_layer *c = st->conv;
     float *scratch = buffer_at(rc, rc->plan->scratch);
     const size_t scratch_stride = (size_t)rc->plan->scratch_per_thread;
     step_job job;
-    if (c->winograd != NULL) {
+    if (st->dot != NULL) {
+        job.channel0 = (pyd_channel0_job){.shape = s, .dot = st->dot, .input = in,
+                                          .packed = weights, .output = out, .scratch = scratch,
+                                          .scratch_stride = scratch_stride};
+        pyd_threadpool_parallelize(m->pool, pyd_channel0_task, &job,
+                                   pyd_channel0_job_init(&job.channel0, m->threads));
+    } else if (c->winograd != NULL) {
         job.wino = (pyd_wino_job){.transforms = c->winograd, .shape = s, .ukernel = c->ukernel,
                                   .input = in, .packed = weights, .bias = c->bias,
                                   .output = out, .scratch = scratch,
@@ -137,7 +148,7 @@ static void run_step(const run_context *rc, const pyd_step *st) {
     switch (st->kind) {
     case PYD_STEP_CONV: {
         const pyd_conv3x3_shape s = conv_shape(rc, st);
-        run_conv(rc, st->conv, step_weights(rc, st), &s, in, out);
+        run_conv(rc, st, step_weights(rc, st), &s, in, out);
         return;
     }
     case PYD_STEP_DECONV: {
@@ -231,7 +242,7 @@ static void run_group(const run_context *rc, const pyd_band_group *g) {
                 s.in_height = hi - lo;
                 s.out_height = done[j] - was_done[j];
                 s.pad_top = lo - top;
-                run_conv(rc, st->conv, weights[j], &s, in,
+                run_conv(rc, st, weights[j], &s, in,
                          out + (size_t)(was_done[j] - (j + 1 < count ? first[j] : 0)) * out_row);
             }
             seconds[j] += observer_now(obs) - t0;

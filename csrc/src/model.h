@@ -22,6 +22,10 @@ typedef struct pyd_conv_layer {
                                             im2col */
     float *packed;          /* pyd_conv3x3_pack or pyd_wino_pack_raw for ukernel, in the arena */
     float *bias;            /* the bias alone (Winograd applies it in the output transform) */
+    /* A decoder's last layer (disp6) at a level with an output, when the head is a sigmoid or a
+     * relu: channel 0 packed for the convolution to one channel (pyd_conv3x3_channel0_pack),
+     * which a pass at that level runs instead (the head reads nothing else); else NULL. */
+    float *channel0;
 } pyd_conv_layer;
 
 typedef struct pyd_deconv_layer {
@@ -44,6 +48,7 @@ struct pydnet_model {
     /* The band height of the band-fused chains (an encoder level's two layers, a decoder's
      * four) from the plan: 0 = the rule (plan.c), PYD_BAND_WHOLE = layer by layer, > 0 rows. */
     int32_t encoder_band[PYDNET_MAX_LEVELS], decoder_band[PYDNET_MAX_LEVELS];
+    const pyd_dot3x3 *dot3x3; /* the row function of the layers' channel0 (pyd_select_dot3x3) */
     void *arena;            /* one allocation holding every packed tensor */
     size_t arena_bytes;
     /* The threads of its inferences (NULL for one thread), owned by the model rather than by a

@@ -71,6 +71,13 @@ static void add_conv(const pydnet_model *m, pyd_plan *p, const char *name, const
     s->macs = (int64_t)s->out_height * s->out_width * 9 * c->in_channels * c->out_channels;
 }
 
+/* Whether a pass at `level` runs level k's last decoder layer on channel 0 alone: at the output
+ * level, where the head reads nothing else (pyd_conv_layer.channel0), unless a layer hook sees
+ * every layer's whole output (fuse = 0). */
+static int channel0_at(const pydnet_model *m, int32_t k, int32_t level, int fuse) {
+    return fuse && k == level && m->decoder[k - 1][3].channel0 != NULL;
+}
+
 static int32_t gcd(int32_t a, int32_t b) { return b == 0 ? a : gcd(b, a % b); }
 
 static uint64_t div_up(uint64_t a, uint64_t b) { return (a + b - 1) / b; }
@@ -376,10 +383,14 @@ void pyd_make_plan(const pydnet_model *m, int32_t height, int32_t width, int32_t
                                   m->decoder_band[i - 1])
                      : 0;
             for (int j = 0; j < 4; j++) {
-                decoder[i][j] = new_region(
-                    &l, pixels * (uint64_t)d->decoder_channels[j] * sizeof(float));
+                const uint64_t channels = j == 3 && channel0_at(m, i, level, fuse)
+                                              ? 1
+                                              : (uint64_t)d->decoder_channels[j];
+                decoder[i][j] = new_region(&l, pixels * channels * sizeof(float));
                 scratch = max_size(scratch, conv_scratch(layers[j]));
             }
+            scratch = max_size(scratch, pyd_conv3x3_channel0_scratch_floats(
+                                            m->decoder[i - 1][3].in_channels));
             if (i > level) {
                 const pyd_deconv_layer *u = &m->upsampler[i - 1];
                 scratch = max_size(scratch, pyd_deconv2x2_scratch_floats(
@@ -430,9 +441,18 @@ void pyd_make_plan(const pydnet_model *m, int32_t height, int32_t width, int32_t
         in_stride = concat_stride[k];
         for (int j = 0; j < 4; j++) {
             snprintf(name, sizeof name, "L%d.estimator.disp%d", (int)k, j + 3);
+            const int one = j == 3 && channel0_at(m, k, level, fuse);
             add_conv(m, p, name, &m->decoder[k - 1][j], in, h, w, in_stride,
-                     ref(decoder[k][j], 0), d->decoder_channels[j],
+                     ref(decoder[k][j], 0), one ? 1 : d->decoder_channels[j],
                      j < 3 ? PYD_ACTIVATION_LEAKY_RELU : PYD_ACTIVATION_NONE);
+            if (one) {
+                pyd_step *s = &p->steps[p->step_count - 1];
+                s->algorithm = "channel 0 direct";
+                s->ukernel = NULL;
+                s->dot = m->dot3x3;
+                s->out_channels = 1;
+                s->macs /= d->decoder_channels[3];
+            }
             in = ref(decoder[k][j], 0);
             in_stride = d->decoder_channels[j];
         }
@@ -476,7 +496,7 @@ void pyd_make_plan(const pydnet_model *m, int32_t height, int32_t width, int32_t
         s->algorithm = (d->flags & PYDNET_FLAG_RELU_HEAD) ? "relu head" : "sigmoid head";
         s->in_height = s->out_height = h;
         s->in_width = s->out_width = w;
-        s->in_stride = d->decoder_channels[3];
+        s->in_stride = channel0_at(m, level, level, fuse) ? 1 : d->decoder_channels[3];
         s->out_channels = s->out_stride = 1;
     }
     s = add_step(p, PYD_STEP_RESIZE, "resize", ref(head, 0), PYD_PLAN_OUTPUT);
@@ -500,7 +520,7 @@ void pyd_make_plan(const pydnet_model *m, int32_t height, int32_t width, int32_t
         use(&l, st->in == PYD_PLAN_INPUT && input_region >= 0 ? ref(input_region, 0) : st->in,
             from, to);
         use(&l, st->out, from, to);
-        const pyd_conv_layer *c = st->kind == PYD_STEP_CONV ? st->conv : NULL;
+        const pyd_conv_layer *c = st->kind == PYD_STEP_CONV && st->dot == NULL ? st->conv : NULL;
         if (c != NULL && c->algorithm != PYD_CONV_ALGORITHM_IM2COL) {
             /* in 64 bits, as every region: on a 32-bit target the product could wrap */
             const uint64_t floats = pyd_wino_packed_floats((int32_t)c->algorithm, c->in_channels,

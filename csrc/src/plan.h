@@ -28,6 +28,8 @@ typedef struct pyd_step {
     char name[32];                      /* as in pydnet_tensor_view, e.g. "L3.estimator.disp4" */
     const char *algorithm;              /* e.g. "im2col", "winograd F4", "deconv gemm" */
     const pyd_gemm_ukernel *ukernel;    /* NULL for steps that use none */
+    const pyd_dot3x3 *dot;              /* a PYD_STEP_CONV of its layer's channel 0 alone
+                                           (pyd_conv_layer.channel0), else NULL */
     const pyd_conv_layer *conv;         /* PYD_STEP_CONV */
     const pyd_deconv_layer *deconv;     /* PYD_STEP_DECONV */
     uint64_t in, out;

@@ -304,6 +304,15 @@ static void read_values(const pyd_tensor *t, float *dst) {
     }
 }
 
+/* Whether layer c is a decoder's last at a level with an output whose head reads its channel 0
+ * alone (a sigmoid or relu head: a conv head reads all of them), so that a pass at that level
+ * computes only that channel (pyd_conv3x3_channel0_pack). */
+static int has_channel0(const pydnet_model *m, const pyd_conv_layer *c) {
+    const int32_t k = c->level;
+    return (m->info.flags & PYDNET_FLAG_CONV_HEAD) == 0 && k >= 1 &&
+           k <= m->info.output_levels && c == &m->decoder[k - 1][3];
+}
+
 /* Every layer is a weight tensor and its bias, adjacent in the list. */
 pydnet_status pyd_prepack(pydnet_model *m, const pyd_tensor *list, size_t count,
                           const char *plan, pyd_consumed_fn *consumed, pydnet_error *error) {
@@ -312,6 +321,7 @@ pydnet_status pyd_prepack(pydnet_model *m, const pyd_tensor *list, size_t count,
     if (parsed != PYDNET_OK) {
         return parsed;
     }
+    m->dot3x3 = pyd_select_dot3x3(m->isa);
     uint64_t arena_floats = 0; /* 64-bit, checked below: a 32-bit target must not wrap */
     size_t scratch_floats = 0;
     for (size_t i = 0; i + 1 < count; i += 2) {
@@ -326,6 +336,9 @@ pydnet_status pyd_prepack(pydnet_model *m, const pyd_tensor *list, size_t count,
                               : NULL;
             arena_floats += align_floats(packed_conv_floats(c)) +
                             align_floats((size_t)c->out_channels);
+            if (has_channel0(m, c)) {
+                arena_floats += align_floats(pyd_conv3x3_channel0_packed_floats(c->in_channels));
+            }
         } else {
             pyd_deconv_layer *d = w->deconv;
             d->ukernel = pyd_select_gemm(m->isa, 4 * d->out_channels);
@@ -382,6 +395,11 @@ pydnet_status pyd_prepack(pydnet_model *m, const pyd_tensor *list, size_t count,
             memcpy(next, bias, (size_t)c->out_channels * sizeof(float));
             c->bias = next;
             next += align_floats((size_t)c->out_channels);
+            if (has_channel0(m, c)) {
+                pyd_conv3x3_channel0_pack(c->in_channels, scratch, bias, next);
+                c->channel0 = next;
+                next += align_floats(pyd_conv3x3_channel0_packed_floats(c->in_channels));
+            }
         } else {
             pyd_deconv_layer *d = w->deconv;
             pyd_deconv2x2_pack(d->in_channels, d->out_channels, d->ukernel->nr, scratch, bias,

@@ -40,13 +40,15 @@ static void record_layer(void *state, const pyd_step *step, const float *data, d
             if (step->ukernel != NULL) {
                 const char *u = strstr(step->ukernel->name, "ukernel_");
                 shape = u != NULL ? u + strlen("ukernel_") : step->ukernel->name;
+            } else if (step->dot != NULL) {
+                shape = step->dot->name + strlen("pyd_"); /* "dot3x3__avx2" */
             }
             char band[24] = "";
             if (step->group >= 0) {
                 snprintf(band, sizeof band, ", band %d", (int)ps->plan->groups[step->group].band);
             }
             snprintf(row->kernel, sizeof row->kernel, "%s%s%s%s", step->algorithm,
-                     step->ukernel != NULL ? " " : "", shape, band);
+                     *shape != '\0' ? " " : "", shape, band);
             row->height = step->out_height;
             row->width = step->out_width;
             row->channels = step->out_channels;

@@ -685,6 +685,71 @@ static void test_relu_head(void) {
     free(ref);
 }
 
+/* The convolution to one channel on every ISA this machine runs (NEON under qemu included),
+ * against the naive double convolution's channel 0: widths around the row functions' 8 pixels a
+ * call, 3 * cin on and off multiples of 8 and 4, sub-maps whose pad_top leaves patch rows out
+ * (a band), a strided output, 1 and 2 threads. */
+static void test_conv3x3_channel0(void) {
+    static const int32_t cases[][6] = {
+        /* in_h, in_w, cin, pad_top, out_h, out_stride */
+        {1, 1, 1, 1, 1, 1},  {3, 2, 3, 1, 3, 1},   {4, 7, 2, 1, 4, 1},  {5, 8, 32, 1, 5, 1},
+        {6, 9, 5, 1, 6, 3},  {2, 17, 32, 1, 2, 1}, {7, 26, 13, 1, 7, 2}, {9, 33, 32, 1, 9, 1},
+        {4, 40, 8, 0, 2, 1}, {6, 12, 24, 2, 5, 1},
+    };
+    static const int32_t isas[] = {PYDNET_ISA_SCALAR, PYDNET_ISA_AVX2, PYDNET_ISA_AVX512,
+                                   PYDNET_ISA_NEON};
+    uint64_t state = 17;
+    int ran = 0;
+    for (size_t c = 0; c < sizeof cases / sizeof cases[0]; c++) {
+        const int32_t *k = cases[c];
+        const conv_case cc = {k[0], k[1], k[2], k[2], 8, 8, 1, k[3], 1, 1, 1,
+                              PYD_ACTIVATION_NONE, PYD_INPUT_F32, 0};
+        const int32_t out_h = k[4], out_w = k[1], ostride = k[5];
+        const size_t in_n = (size_t)cc.in_h * cc.in_w * cc.cin, pixels = (size_t)out_h * out_w;
+        float *in = xmalloc(in_n * sizeof(float));
+        float *w = xmalloc((size_t)8 * cc.cin * 9 * sizeof(float));
+        float bias[8];
+        fill_uniform(in, in_n, &state);
+        fill_uniform(w, (size_t)8 * cc.cin * 9, &state);
+        fill_uniform(bias, 8, &state);
+        double *ref = xmalloc(pixels * 8 * sizeof(double));
+        double *mag = xmalloc(pixels * 8 * sizeof(double));
+        naive_conv3x3(&cc, out_h, out_w, in, w, bias, 0.0f, ref, mag);
+        float *out = xmalloc((pixels * (size_t)ostride + 1) * sizeof(float));
+        for (size_t i = 0; i < sizeof isas / sizeof isas[0]; i++) {
+            if (!pyd_isa_supported(isas[i])) {
+                continue;
+            }
+            for (int32_t threads = 1; threads <= 2; threads++) {
+                pyd_conv3x3_shape s = make_shape(&cc, out_h, out_w, 0.0f);
+                s.out_channels = 1;
+                s.out_stride = ostride;
+                fill_nan(out, pixels * (size_t)ostride + 1);
+                CHECK(pyd_conv3x3_channel0_run(isas[i], &s, in, w, bias, out, threads) == 0);
+                int ok = 1;
+                for (size_t p = 0; p < pixels; p++) {
+                    const double got = out[p * (size_t)ostride], want = ref[p * 8];
+                    ok &= fabs(got - want) <= dot_tolerance(9 * (size_t)cc.cin, mag[p * 8]);
+                    for (int32_t j = 1; j < ostride; j++) {
+                        ok &= isnan(out[p * (size_t)ostride + (size_t)j]); /* untouched */
+                    }
+                }
+                ok &= isnan(out[pixels * (size_t)ostride]);
+                CHECK_MSG(ok, "channel 0, %s, %dx%dx%d pad_top %d, %d threads",
+                          pydnet_isa_name(isas[i]), (int)cc.in_h, (int)cc.in_w, (int)cc.cin,
+                          (int)cc.pad_top, (int)threads);
+                ran++;
+            }
+        }
+        free(in);
+        free(w);
+        free(ref);
+        free(mag);
+        free(out);
+    }
+    CHECK(ran >= 20);
+}
+
 const test_case kernel_tests[] = {
     {"ukernel_table", test_ukernel_table},
     {"gemm_ukernels", test_gemm_ukernels},
@@ -695,5 +760,6 @@ const test_case kernel_tests[] = {
     {"resize", test_resize},
     {"sigmoid_head", test_sigmoid_head},
     {"relu_head", test_relu_head},
+    {"conv3x3_channel0", test_conv3x3_channel0},
     {NULL, NULL},
 };

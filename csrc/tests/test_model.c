@@ -760,8 +760,12 @@ static void test_hook_and_profile(void) {
     CHECK(strcmp(log.first, "pyramid.conv1a") == 0);
     CHECK(strcmp(log.last, "L3.disparity") == 0);
     CHECK_MSG(!log.saw_level_below, "level 3 ran a decoder of level 1 or 2");
+    /* The same, but for rounding: without a hook the pass computes channel 0 of L3.disp6 alone
+     * by dot products (pyd_conv3x3_channel0), with one the whole layer by its algorithm, which
+     * sums the same 288 products in another order; 1e-6 is over ten times the difference such a
+     * reordering makes here (the head's sigmoid scales it by at most 0.075). */
     float *plain = infer_float(model, image, h, w, 3, h, w);
-    CHECK_CLOSE(out, plain, (size_t)h * w, 0.0, "the hook changes the result");
+    CHECK_CLOSE(out, plain, (size_t)h * w, 1e-6, "the hook changes the result");
     free(plain);
 
     pydnet_layer_profile rows[64];
