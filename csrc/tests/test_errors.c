@@ -413,20 +413,23 @@ static void test_io_errors(void) {
 
 /* ------------------------------------------------------------------ arguments */
 
-static pydnet_model *load_small(int32_t threads) {
+static pydnet_model *load_arch(const char *name, int32_t threads, const char *plan) {
     gen_arch a;
-    gen_arch_by_name("small", &a);
+    gen_arch_by_name(name, &a);
     size_t size = 0;
     uint8_t *file = gen_weights(&a, 1, GEN_LAYOUT_CANONICAL, &size);
     pydnet_options options;
     pydnet_options_init(&options);
     options.threads = threads;
+    options.plan = plan;
     pydnet_model *model = NULL;
     pydnet_error error;
     CHECK_OK(pydnet_load_from_memory(file, size, &options, &model, &error), &error);
     free(file);
     return model;
 }
+
+static pydnet_model *load_small(int32_t threads) { return load_arch("small", threads, NULL); }
 
 static void test_load_arguments(void) {
     sample s = make_sample("tiny1");
@@ -877,21 +880,6 @@ static void test_frame_arguments(void) {
     free(out);
 }
 
-static pydnet_model *load_arch(const char *name, int32_t threads, const char *plan) {
-    gen_arch a;
-    gen_arch_by_name(name, &a);
-    size_t size = 0;
-    uint8_t *file = gen_weights(&a, 1, GEN_LAYOUT_CANONICAL, &size);
-    pydnet_options options;
-    pydnet_options_init(&options);
-    options.threads = threads;
-    options.plan = plan;
-    pydnet_model *model = NULL;
-    pydnet_error error;
-    CHECK_OK(pydnet_load_from_memory(file, size, &options, &model, &error), &error);
-    free(file);
-    return model;
-}
 
 /* Whether `error` is the refusal of a frame with a value that is not finite in row `row`, and
  * `out` (n floats) still holds the sentinel it was filled with. */
