@@ -1281,7 +1281,7 @@ def test_conv3x3_channel0_refuses_what_it_cannot_run():
         np.zeros(16, np.float32),
     )
 
-    def run(**fields) -> int:
+    def run(isa: int = 1, **fields) -> int:
         shape = ffi.new("pyd_conv3x3_shape *")
         shape.in_height, shape.in_width, shape.in_channels, shape.in_stride = 4, 4, 8, 8
         shape.out_height, shape.out_width, shape.out_channels, shape.out_stride = 4, 4, 1, 1
@@ -1289,10 +1289,14 @@ def test_conv3x3_channel0_refuses_what_it_cannot_run():
         for key, value in fields.items():
             setattr(shape, key, value)
         return lib.pyd_conv3x3_channel0_run(
-            1, shape, fptr(x), fptr(weights), fptr(bias), fptr(out), 1
+            isa, shape, fptr(x), fptr(weights), fptr(bias), fptr(out), 1
         )
 
     assert run() == 0
+    # "auto", an unknown value and the ISAs this machine cannot run: refused, not run on another
+    missing = [_isa_code(n) for n in CHANNEL0_ISAS if not lib.pyd_isa_supported(_isa_code(n))]
+    for isa in (0, 99, *missing):
+        assert run(isa) == -1, isa
     for bad in (
         {"stride": 2},
         {"in_stride": 9},

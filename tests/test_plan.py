@@ -188,6 +188,21 @@ def band_rows(model, size=(256, 512)) -> dict[str, int]:
     }
 
 
+def test_output_level_last_layer_sets_no_tile_of_the_band():
+    """At its output level a decoder's last layer runs on channel 0 by dot products (CHANNEL0),
+    whatever its algorithm, so the band is rounded to the other members' tiles alone, as
+    pydnet_measure_plan, which reads them from a profile, counts them."""
+    four = "L1.estimator.disp3=winograd4,L1.estimator.disp4=winograd4,L1.estimator.disp5=winograd4"
+    decoder1 = {f"L1.estimator.disp{j}" for j in range(3, 7)}
+    for conv, plan in [
+        ("auto", four + ",L1.estimator=rows4"),  # disp6: F(6,3) by the rule
+        ("auto", four + ",L1.estimator.disp6=im2col,L1.estimator=rows4"),
+        ("im2col", "L1.estimator.disp6=winograd6,L1.estimator=rows4"),
+    ]:
+        model = pydnet_engine.load_bytes(model_bytes(), threads=2, conv=conv, plan=plan)
+        assert band_rows(model) == dict.fromkeys(decoder1, 4), plan
+
+
 def test_plan_sets_the_bands_of_chains():
     """At 256x512 the rule fuses the level-1 decoder alone (18 rows); a plan sets any chain's
     band (rounded up to whole tiles of its members) or runs it layer by layer, and the outputs

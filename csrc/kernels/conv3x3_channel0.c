@@ -92,7 +92,7 @@ int32_t pyd_conv3x3_channel0_run(int32_t isa, const pyd_conv3x3_shape *shape, co
                                  const float *weights_oihw, const float *bias, float *output,
                                  int32_t threads) {
     const pyd_dot3x3 *dot = pyd_select_dot3x3(isa);
-    if (dot == NULL || !pyd_isa_supported(dot->isa) || threads < 1 || shape->stride != 1 ||
+    if (!pyd_isa_supported(isa) || dot == NULL || threads < 1 || shape->stride != 1 ||
         shape->in_format != PYD_INPUT_F32 || shape->in_stride != shape->in_channels ||
         shape->in_channels < 1 || shape->out_channels != 1 || shape->out_stride < 1 ||
         shape->activation != PYD_ACTIVATION_NONE ||

@@ -376,8 +376,14 @@ void pyd_make_plan(const pydnet_model *m, int32_t height, int32_t width, int32_t
         scratch = max_size(scratch, conv_scratch(encoder[1]));
         decoder_band[i] = 0;
         if (i >= level) {
-            const pyd_conv_layer *layers[4] = {&m->decoder[i - 1][0], &m->decoder[i - 1][1],
-                                               &m->decoder[i - 1][2], &m->decoder[i - 1][3]};
+            /* At the output level the last member runs on channel 0 by dot products, a pixel a
+             * row of output at a time (channel0_at): no tile to round the band to. */
+            pyd_conv_layer direct = m->decoder[i - 1][3];
+            direct.algorithm = PYD_CONV_ALGORITHM_IM2COL;
+            direct.out_channels = 1;
+            const pyd_conv_layer *layers[4] = {
+                &m->decoder[i - 1][0], &m->decoder[i - 1][1], &m->decoder[i - 1][2],
+                channel0_at(m, i, level, fuse) ? &direct : &m->decoder[i - 1][3]};
             decoder_band[i] =
                 fuse ? chain_band(layers, 4, h, w, (uint64_t)w * intermediate * sizeof(float),
                                   m->decoder_band[i - 1])
