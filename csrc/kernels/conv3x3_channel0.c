@@ -111,7 +111,8 @@ int32_t pyd_conv3x3_channel0_run(int32_t isa, const pyd_conv3x3_shape *shape, co
     pyd_channel0_job job = {.shape = shape, .dot = dot, .input = input, .packed = packed,
                             .output = output, .scratch = packed + packed_floats,
                             .scratch_stride = per_thread};
-    pyd_threadpool_run((uint32_t)threads, pyd_channel0_task, &job, pyd_channel0_job_init(&job, threads));
+    pyd_threadpool_run((uint32_t)threads, pyd_channel0_task, &job,
+                       pyd_channel0_job_init(&job, threads));
     pyd_aligned_free(packed);
     return 0;
 }
