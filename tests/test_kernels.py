@@ -982,6 +982,21 @@ def test_sigmoid_head(h, w, in_stride, scale, threads):
         assert np.array_equal(got, run_head(x, in_stride, scale, 1))
 
 
+def test_sigmoid_head_dense():
+    """The whole range of the kernel's exp (Cody-Waite reduction, a polynomial, 2^n by bits):
+    2^21 evenly spaced points of [-95, 95] and the floats a few ulp around every boundary of the
+    reduction ((k + 1/2) ln2) and of the cut-offs (87, 87.3), against float64; the same tolerance
+    as test_sigmoid_head (measured over every float of [-90, 90]: 2.3e-7 relative)."""
+    k = np.arange(-130, 131, dtype=np.float64)
+    edges = np.concatenate([(k + 0.5) * np.log(2.0), [87.0, -87.0, 87.3, -87.3]]).astype(np.float32)
+    around = (edges.view(np.int32)[:, None] + np.arange(-3, 4, dtype=np.int32)).view(np.float32)
+    x = np.concatenate([np.linspace(-95, 95, 1 << 21, dtype=np.float32), around.ravel()])
+    x = x.reshape(1, -1)
+    ref = sigmoid_ref(x, 0.3)
+    got = run_head(x, 1, 0.3, 2)
+    assert_close(got, ref, 1e-6 * ref + 1e-38, "sigmoid head, dense")
+
+
 def test_sigmoid_head_limits():
     """The saturated ends: 0 and exactly scale, not NaN, for huge and infinite inputs."""
     x = np.array([[-3.4e38, -np.inf, -1e4, 1e4, 3.4e38, np.inf]], dtype=np.float32)
