@@ -1207,8 +1207,9 @@ def test_isa_queries():
 @pytest.mark.parametrize("isa", ["avx2", "avx512", "neon", "scalar"])
 def test_each_layer_runs_the_kernel_that_pads_its_channels_least(isa):
     """Every conv and upsampler of a pass uses, of its ISA's micro-kernels, the one whose width
-    pads its output channels (4x for an upsampler's taps) least, the wider on a tie: the 8-channel
-    last layer of each decoder gets a narrow one where the ISA has it (AVX2 12x8)."""
+    pads its output channels least (an upsampler runs one GEMM of cout columns per tap), the wider
+    on a tie: the 8-channel last layer of each decoder and the 8-channel upsamplers get a narrow
+    one where the ISA has it (AVX2 12x8)."""
     kernels = [k for k in CONV_KERNELS if k.name.endswith("__" + isa)]
     if not kernels or not kernels[0].supported:
         pytest.skip(f"this CPU or build has no {isa} kernels")
@@ -1219,7 +1220,7 @@ def test_each_layer_runs_the_kernel_that_pads_its_channels_least(isa):
         used = [k for k in kernels if k.name.removeprefix("pyd_f32_gemm_ukernel_") in row["kernel"]]
         if not used:
             continue  # the head and the resize use no GEMM
-        channels = row["shape"][2] * (4 if row["name"].endswith("upsampler") else 1)
+        channels = row["shape"][2]
         padded = {k.name: -(-channels // k.nr) * k.nr for k in kernels}
         best = min(kernels, key=lambda k: (padded[k.name], -k.nr))
         assert used == [best], (row["name"], row["kernel"], channels)

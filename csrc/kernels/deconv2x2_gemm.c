@@ -1,67 +1,85 @@
-/* 2x2 stride-2 transposed convolution as a GEMM on the conv micro-kernels: every input pixel owns
- * a disjoint 2x2 output block, so it is one GEMM row per input pixel, [pixels][cin] x
- * [cin][4 cout], whose 2x2 block of outputs is then scattered to its four pixels. */
+/* 2x2 stride-2 transposed convolution as GEMMs on the conv micro-kernels: every input pixel owns
+ * a disjoint 2x2 output block, so each of the four positions (dy, dx) of the block is one GEMM,
+ * [pixels][cin] x [cin][cout]. Consecutive input pixels of a row land two output pixels apart, so
+ * a micro-kernel tile of pixels within one input row writes its outputs in place, rows
+ * 2 * out_stride apart, into the (concatenated) output: no scatter and no copy. A kernel whose nr
+ * is cout (12x8 for PyD-Net's 8 channels on AVX2) makes that one call a position. */
 #include <string.h>
 
 #include "../common/aligned_alloc.h"
-#include "../common/copy_floats.h"
 #include "../src/threadpool.h" /* pyd_threadpool_run: the entry points that take a thread count */
 #include "kernels.h"
 
+/* Column blocks of one position: cout padded to nr. */
+static size_t blocks_of(int32_t out_channels, uint32_t nr) {
+    return ((size_t)out_channels + nr - 1) / nr;
+}
+
 size_t pyd_deconv2x2_packed_floats(int32_t in_channels, int32_t out_channels, uint32_t nr) {
-    const size_t n = 4 * (size_t)out_channels, blocks = (n + nr - 1) / nr;
-    return blocks * nr * ((size_t)in_channels + 1u);
+    const size_t b = blocks_of(out_channels, nr);
+    return 4 * b * nr * (size_t)in_channels + b * nr;
 }
 
 void pyd_deconv2x2_pack(int32_t in_channels, int32_t out_channels, uint32_t nr,
                         const float *weights_iohw, const float *bias, float *packed) {
-    const size_t cin = (size_t)in_channels, cout = (size_t)out_channels, n = 4 * cout;
-    const size_t blocks = (n + nr - 1) / nr;
+    const size_t cin = (size_t)in_channels, cout = (size_t)out_channels;
+    const size_t b = blocks_of(out_channels, nr);
     memset(packed, 0, pyd_deconv2x2_packed_floats(in_channels, out_channels, nr) * sizeof(float));
-    float *packed_bias = packed + blocks * cin * nr;
-    for (size_t j = 0; j < n; j++) {
-        const size_t t = j / cout, co = j % cout;
-        float *column = packed + (j / nr) * cin * nr + j % nr;
-        for (size_t ci = 0; ci < cin; ci++) {
-            column[ci * nr] = weights_iohw[(ci * cout + co) * 4 + t];
+    float *packed_bias = packed + 4 * b * nr * cin;
+    for (size_t t = 0; t < 4; t++) {
+        for (size_t co = 0; co < cout; co++) {
+            float *column = packed + (t * b + co / nr) * cin * nr + co % nr;
+            for (size_t ci = 0; ci < cin; ci++) {
+                column[ci * nr] = weights_iohw[(ci * cout + co) * 4 + t];
+            }
         }
-        packed_bias[j] = bias[co];
+    }
+    for (size_t co = 0; co < cout; co++) {
+        packed_bias[co] = bias[co];
     }
 }
 
 size_t pyd_deconv2x2_scratch_floats(int32_t in_channels, int32_t out_channels, uint32_t mr) {
-    return (size_t)mr * ((size_t)in_channels + 4u * (size_t)out_channels);
+    (void)out_channels; /* the outputs go in place */
+    return (size_t)mr * (size_t)in_channels;
 }
 
-/* Micro-kernel tiles of mr input pixels a task. */
+/* Micro-kernel tiles a task. */
 #define TASK_TILES 4
+
+/* Tiles of mr pixels along each input row, the last one of a row shorter. */
+static size_t tiles_x_of(const pyd_deconv2x2_job *job) {
+    const size_t mr = job->ukernel->mr;
+    return ((size_t)job->in_width + mr - 1) / mr;
+}
 
 size_t pyd_deconv2x2_job_init(pyd_deconv2x2_job *job, int threads) {
     (void)threads; /* tasks of a fixed size: enough of them for any thread count here */
-    const size_t pixels = (size_t)job->in_height * (size_t)job->in_width;
-    const size_t per_task = TASK_TILES * (size_t)job->ukernel->mr;
-    return (pixels + per_task - 1) / per_task;
+    const size_t tiles = (size_t)job->in_height * tiles_x_of(job);
+    return (tiles + TASK_TILES - 1) / TASK_TILES;
 }
 
 void pyd_deconv2x2_task(void *context, uint32_t thread, size_t task) {
     const pyd_deconv2x2_job *job = context;
     const pyd_gemm_ukernel *uk = job->ukernel;
-    const size_t cin = (size_t)job->in_channels, cout = (size_t)job->out_channels, n = 4 * cout;
-    const size_t mr = uk->mr, nr = uk->nr, blocks = (n + nr - 1) / nr;
-    const size_t pixels = (size_t)job->in_height * (size_t)job->in_width;
+    const size_t cin = (size_t)job->in_channels, cout = (size_t)job->out_channels;
+    const size_t mr = uk->mr, nr = uk->nr, b = blocks_of(job->out_channels, uk->nr);
     const size_t in_width = (size_t)job->in_width, ow = 2 * in_width;
+    const size_t pixels = (size_t)job->in_height * in_width;
     const size_t in_stride = (size_t)job->in_stride, out_stride = (size_t)job->out_stride;
-    const float *bias = job->packed + blocks * cin * nr;
-    float *a_tail = job->scratch + job->scratch_stride * thread, *tile = a_tail + mr * cin;
-    const size_t begin = task * TASK_TILES * mr;
-    const size_t end = pixels - begin < TASK_TILES * mr ? pixels : begin + TASK_TILES * mr;
-    for (size_t first = begin; first < end; first += mr) {
-        const size_t rows = end - first < mr ? end - first : mr;
+    const size_t tiles_x = tiles_x_of(job), tiles = (size_t)job->in_height * tiles_x;
+    const float *bias = job->packed + 4 * b * nr * cin;
+    float *a_tail = job->scratch + job->scratch_stride * thread;
+    const size_t end = tiles - task * TASK_TILES < TASK_TILES ? tiles : (task + 1) * TASK_TILES;
+    for (size_t tile = task * TASK_TILES; tile < end; tile++) {
+        const size_t y = tile / tiles_x, x = tile % tiles_x * mr;
+        const size_t rows = in_width - x < mr ? in_width - x : mr, first = y * in_width + x;
         const float *a = job->input + first * in_stride;
         size_t lda = in_stride;
-        if (rows < mr) {
-            /* The micro-kernel reads mr rows: give the last tile zero rows, not memory past the
-             * tensor. */
+        if (first + mr > pixels) {
+            /* The micro-kernel reads mr rows (past the row is the next row's pixels, whose
+             * outputs it does not store): give the tensor's last tile zero rows, not memory past
+             * it. */
             memset(a_tail, 0, mr * cin * sizeof(float));
             for (size_t r = 0; r < rows; r++) {
                 memcpy(a_tail + r * cin, a + r * lda, cin * sizeof(float));
@@ -69,15 +87,11 @@ void pyd_deconv2x2_task(void *context, uint32_t thread, size_t task) {
             a = a_tail;
             lda = cin;
         }
-        for (size_t jb = 0; jb < blocks; jb++) {
-            uk->fn(rows, n - jb * nr, cin, a, lda, job->packed + jb * cin * nr, bias + jb * nr,
-                   tile + jb * nr, n, job->activation, job->alpha);
-        }
-        for (size_t r = 0; r < rows; r++) {
-            const size_t y = (first + r) / in_width, x = (first + r) % in_width;
-            for (size_t q = 0; q < 4; q++) {
-                pyd_copy_floats(job->output + ((2 * y + q / 2) * ow + 2 * x + q % 2) * out_stride,
-                                tile + r * n + q * cout, cout);
+        for (size_t t = 0; t < 4; t++) {
+            float *c = job->output + ((2 * y + t / 2) * ow + 2 * x + t % 2) * out_stride;
+            for (size_t jb = 0; jb < b; jb++) {
+                uk->fn(rows, cout - jb * nr, cin, a, lda, job->packed + (t * b + jb) * cin * nr,
+                       bias + jb * nr, c + jb * nr, 2 * out_stride, job->activation, job->alpha);
             }
         }
     }
@@ -92,7 +106,8 @@ int32_t pyd_deconv2x2s2_run(int32_t ukernel, int32_t in_height, int32_t in_width
     if (uk == NULL || !pyd_isa_supported(uk->isa) || threads < 1) {
         return -1;
     }
-    const size_t packed_floats = pyd_deconv2x2_packed_floats(in_channels, out_channels, uk->nr);
+    const size_t packed_floats =
+        (pyd_deconv2x2_packed_floats(in_channels, out_channels, uk->nr) + 15) / 16 * 16;
     const size_t per_thread = pyd_deconv2x2_scratch_floats(in_channels, out_channels, uk->mr);
     const size_t bytes = (packed_floats + per_thread * (size_t)threads) * sizeof(float);
     float *packed = pyd_aligned_alloc(bytes);

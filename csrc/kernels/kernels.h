@@ -310,9 +310,10 @@ typedef struct pyd_channel0_job {
 size_t pyd_channel0_job_init(const pyd_channel0_job *job, int threads);
 void pyd_channel0_task(void *job, uint32_t thread, size_t task);
 
-/* The model's transposed convolution (deconv2x2_gemm.c), a GEMM on a conv micro-kernel (for
- * N = 4 * cout): weights packed as ceil(4 cout / nr) blocks of [cin][nr] then the bias per
- * (dy, dx, co); scratch per thread: pyd_deconv2x2_scratch_floats. The input needs no padding. */
+/* The model's transposed convolution (deconv2x2_gemm.c), a GEMM on a conv micro-kernel for each
+ * output position (dy, dx) of a pixel, writing in place: weights packed per position as
+ * ceil(cout / nr) blocks of [cin][nr], then the bias padded to those blocks; scratch per thread:
+ * pyd_deconv2x2_scratch_floats. The input needs no padding. */
 size_t pyd_deconv2x2_packed_floats(int32_t in_channels, int32_t out_channels, uint32_t nr);
 void pyd_deconv2x2_pack(int32_t in_channels, int32_t out_channels, uint32_t nr,
                         const float *weights_iohw, const float *bias, float *packed);

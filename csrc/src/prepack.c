@@ -341,7 +341,7 @@ pydnet_status pyd_prepack(pydnet_model *m, const pyd_tensor *list, size_t count,
             }
         } else {
             pyd_deconv_layer *d = w->deconv;
-            d->ukernel = pyd_select_gemm(m->isa, 4 * d->out_channels);
+            d->ukernel = pyd_select_gemm(m->isa, d->out_channels); /* one GEMM a position */
             arena_floats += align_floats(
                 pyd_deconv2x2_packed_floats(d->in_channels, d->out_channels, d->ukernel->nr));
         }
