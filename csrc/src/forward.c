@@ -1,6 +1,7 @@
 /* forward.c: the forward pass, the plan's steps one after the other, each on the model's threads,
  * and the infer entry points. The hot path allocates nothing: a workspace grows only when it is
  * too small. */
+#include <stdatomic.h>
 #include <stdint.h> /* PTRDIFF_MAX, UINTPTR_MAX */
 #include <string.h>
 
@@ -298,7 +299,35 @@ static int all_finite(const float *values, size_t n) {
     return bad == 0;
 }
 
-static pydnet_status check_frame(const pydnet_frame *f, pydnet_error *error) {
+/* Rows a task of the finite check of a float frame: 24 K floats of a 512-wide one. The frame
+ * comes from memory, so the threads' scans overlap their loads (60 us on one thread at 256x512,
+ * a tenth of a level-3 pass). */
+#define FINITE_ROWS 16
+
+typedef struct finite_job {
+    const float *data;
+    size_t row_elements, values; /* floats from one row to the next, and checked in each */
+    int32_t height;
+    _Atomic int32_t first_bad;   /* the first row with a NaN or an infinity, else height */
+} finite_job;
+
+static void finite_task(void *context, uint32_t thread, size_t task) {
+    (void)thread;
+    finite_job *j = context;
+    const int32_t begin = (int32_t)task * FINITE_ROWS;
+    const int32_t end = j->height - begin < FINITE_ROWS ? j->height : begin + FINITE_ROWS;
+    for (int32_t y = begin; y < end && y < atomic_load(&j->first_bad); y++) {
+        if (!all_finite(j->data + (size_t)y * j->row_elements, j->values)) {
+            int32_t seen = atomic_load(&j->first_bad);
+            while (y < seen && !atomic_compare_exchange_weak(&j->first_bad, &seen, y)) {
+            }
+            return;
+        }
+    }
+}
+
+static pydnet_status check_frame(const pydnet_model *m, const pydnet_frame *f,
+                                 pydnet_error *error) {
     if (f->data == NULL) {
         return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT, "the frame's data is NULL");
     }
@@ -337,13 +366,15 @@ static pydnet_status check_frame(const pydnet_frame *f, pydnet_error *error) {
                              (long long)f->row_stride, (int)f->height);
     }
     if (f->format == PYDNET_FORMAT_RGB_F32) {
-        const int64_t rs = frame_row_elements(f);
-        for (int32_t y = 0; y < f->height; y++) {
-            const float *row = (const float *)f->data + (size_t)y * (size_t)rs;
-            if (!all_finite(row, (size_t)f->width * 3)) {
-                return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
-                                     "the image has a NaN or infinite value in row %d", (int)y);
-            }
+        finite_job job = {.data = f->data, .row_elements = (size_t)frame_row_elements(f),
+                          .values = (size_t)f->width * 3, .height = f->height};
+        atomic_init(&job.first_bad, f->height);
+        pyd_threadpool_parallelize(m->pool, finite_task, &job,
+                                   ((size_t)f->height + FINITE_ROWS - 1) / FINITE_ROWS);
+        const int32_t y = atomic_load(&job.first_bad);
+        if (y < f->height) {
+            return pyd_set_error(error, PYDNET_ERROR_INVALID_ARGUMENT,
+                                 "the image has a NaN or infinite value in row %d", (int)y);
         }
     }
     return PYDNET_OK;
@@ -366,7 +397,7 @@ pydnet_status pyd_run(const pydnet_model *model, pydnet_workspace *workspace,
         status = pyd_network_size(model, &height, &width, error);
     }
     if (status == PYDNET_OK) {
-        status = check_frame(frame, error);
+        status = check_frame(model, frame, error);
     }
     if (status != PYDNET_OK) {
         return status;

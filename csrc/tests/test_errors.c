@@ -969,6 +969,28 @@ static void test_nonfinite_frames(void) {
                                 (double)bad[k % 3], (int)y, (int)x, (int)c, (int)level);
                     }
                 }
+                /* Several bad rows, in one task's rows and in others' (the threads check rows
+                 * in parallel): the first is named, whichever thread finds it. */
+                const int32_t pairs[][2] = {{50, 20}, {63, 0}, {17, 18}, {40, 39}};
+                for (size_t k = 0; k < sizeof pairs / sizeof pairs[0]; k++) {
+                    const size_t at0 = (size_t)pairs[k][0] * (size_t)w * 3 + 4;
+                    const size_t at1 = (size_t)pairs[k][1] * (size_t)w * 3 + 7;
+                    const float kept0 = image[at0], kept1 = image[at1];
+                    image[at0] = NAN;
+                    image[at1] = INFINITY;
+                    const int32_t first = pairs[k][0] < pairs[k][1] ? pairs[k][0] : pairs[k][1];
+                    for (size_t i = 0; i < pixels; i++) {
+                        out[i] = 7.0f;
+                    }
+                    const pydnet_status s =
+                        pydnet_infer_frame(model, ws, &frame, 0, 0, 1, out, h, w, &error);
+                    if (!CHECK(refused_at(s, &error, first, out, pixels, 7.0f))) {
+                        fprintf(stderr, "      (%s, %d threads, bad rows %d and %d)\n", archs[a],
+                                (int)threads, (int)pairs[k][0], (int)pairs[k][1]);
+                    }
+                    image[at0] = kept0;
+                    image[at1] = kept1;
+                }
                 /* The row stride's padding, NaN, is not read: the dense frame's output. */
                 for (int32_t y = 0; y < h; y++) {
                     memcpy(padded + (size_t)y * (size_t)padded_row, image + (size_t)y * w * 3,
