@@ -335,6 +335,7 @@ pydnet_status pydnet_workspace_create(const pydnet_model *model, pydnet_workspac
 void pydnet_workspace_free(pydnet_workspace *workspace) {
     if (workspace != NULL) {
         pyd_aligned_free(workspace->buffer);
+        free(workspace->plan);
         free(workspace);
     }
 }

@@ -3,6 +3,7 @@
  * too small. */
 #include <stdatomic.h>
 #include <stdint.h> /* PTRDIFF_MAX, UINTPTR_MAX */
+#include <stdlib.h>
 #include <string.h>
 
 #include "../common/aligned_alloc.h"
@@ -409,32 +410,42 @@ pydnet_status pyd_run(const pydnet_model *model, pydnet_workspace *workspace,
                              (int)out_width, PYDNET_MAX_FRAME_SIDE);
     }
     const int resize = frame->height != height || frame->width != width;
-    pyd_plan p;
-    pyd_make_plan(model, height, width, level, out_height, out_width, resize,
-                  obs == NULL || obs->clock != NULL, &p);
-    if (p.total > SIZE_MAX) {
+    const pyd_plan_key key = {height, width, level, out_height, out_width, resize,
+                              obs == NULL || obs->clock != NULL};
+    if (workspace->plan == NULL && !workspace->uncached) {
+        workspace->plan = malloc(sizeof *workspace->plan); /* NULL: plan on the stack */
+    }
+    pyd_plan local;
+    pyd_plan *p = workspace->plan != NULL ? workspace->plan : &local;
+    if (p == &local || !workspace->plan_valid ||
+        memcmp(&workspace->plan_key, &key, sizeof key) != 0) {
+        pyd_make_plan(model, height, width, level, out_height, out_width, resize, key.fuse, p);
+        workspace->plan_key = key;
+        workspace->plan_valid = p != &local;
+    }
+    if (p->total > SIZE_MAX) {
         return pyd_set_error(error, PYDNET_ERROR_OUT_OF_MEMORY,
                              "a %llu-byte workspace does not fit this target's address space",
-                             (unsigned long long)p.total);
+                             (unsigned long long)p->total);
     }
-    if (workspace->capacity < p.total) {
-        void *grown = pyd_aligned_alloc((size_t)p.total);
+    if (workspace->capacity < p->total) {
+        void *grown = pyd_aligned_alloc((size_t)p->total);
         if (grown == NULL) {
             return pyd_set_error(error, PYDNET_ERROR_OUT_OF_MEMORY,
                                  "out of memory allocating a %llu-byte workspace",
-                                 (unsigned long long)p.total);
+                                 (unsigned long long)p->total);
         }
         pyd_aligned_free(workspace->buffer);
         workspace->buffer = grown;
-        workspace->capacity = (size_t)p.total;
+        workspace->capacity = (size_t)p->total;
     }
     network_input input = {frame->data, input_format(frame->format), frame_row_elements(frame),
                            NULL, NULL};
     if (resize) {
-        float *resized = (float *)(void *)((uint8_t *)workspace->buffer + (size_t)p.input);
+        float *resized = (float *)(void *)((uint8_t *)workspace->buffer + (size_t)p->input);
         input = (network_input){resized, PYD_INPUT_F32, 0, frame, resized};
     }
-    const run_context rc = {model, workspace->buffer, &p, obs, &input, disparity};
+    const run_context rc = {model, workspace->buffer, p, obs, &input, disparity};
     forward(&rc, height, width);
     return pyd_set_ok(error);
 }
@@ -521,7 +532,8 @@ pydnet_status pydnet_infer_frame_in_buffer(const pydnet_model *model, void *buff
     const size_t skip = (PYD_ALIGNMENT - address % PYD_ALIGNMENT) % PYD_ALIGNMENT;
     /* A workspace on the stack over the caller's memory: its capacity covers the plan, so pyd_run
      * allocates nothing. */
-    pydnet_workspace ws = {model, (uint8_t *)buffer + skip, buffer_size - skip};
+    pydnet_workspace ws = {.model = model, .buffer = (uint8_t *)buffer + skip,
+                           .capacity = buffer_size - skip, .uncached = 1};
     return pyd_run(model, &ws, frame, net_height, net_width, level, disparity, out_height, out_width,
                NULL, error);
 }

@@ -59,10 +59,22 @@ struct pydnet_model {
     pyd_threadpool *pool;
 };
 
+/* What a pass's plan depends on besides the model (pyd_make_plan's arguments). */
+typedef struct pyd_plan_key {
+    int32_t height, width, level, out_height, out_width, resize, fuse;
+} pyd_plan_key;
+
 struct pydnet_workspace {
     const pydnet_model *model;
     void *buffer;           /* aligned, `capacity` bytes */
     size_t capacity;
+    /* The plan of the last pass and its key, so that a stream of frames of one size plans once
+     * (25-36 us a pass): allocated by the first pass, as the buffer is. The workspace that the
+     * caller-buffer entry point makes on the stack allocates nothing (uncached) and plans every
+     * pass. */
+    struct pyd_plan *plan;
+    pyd_plan_key plan_key;
+    int plan_valid, uncached;
 };
 
 #endif /* PYD_MODEL_H */

@@ -794,6 +794,73 @@ static void test_hook_and_profile(void) {
  * width), so at least the parameters' float32 bytes; Winograd keeps the same 9 values a 3x3
  * kernel (each pass transforms them into its workspace), so no more than im2col beyond the
  * alignment of each layer, not the 64 of F(6,3)'s transformed kernels. */
+/* A layer hook that counts the views it sees. */
+static void count_view(void *user_data, const pydnet_tensor_view *view) {
+    (void)view;
+    (*(int *)user_data)++;
+}
+
+/* A workspace keeps the plan of its last pass: every change of what the plan depends on (the
+ * network size, level, output size, a resized frame, a layer hook's unfused pass) must plan anew,
+ * and the same one twice must reuse it. Each pass of one workspace against a fresh workspace's. */
+static void test_workspace_plan_cache(void) {
+    pydnet_model *model = load_arch("small", 9, GEN_LAYOUT_CANONICAL, PYDNET_ISA_AUTO, 2);
+    if (model == NULL) {
+        return;
+    }
+    /* frame h, w; network h, w (0: the frame's); level; output h, w; layer hook */
+    const int32_t passes[][8] = {
+        {32, 48, 0, 0, 1, 32, 48, 0},    {32, 48, 0, 0, 1, 32, 48, 0},  {32, 48, 0, 0, 2, 32, 48, 0},
+        {32, 48, 0, 0, 2, 16, 24, 0},    {40, 56, 32, 48, 2, 16, 24, 0}, {40, 56, 32, 48, 2, 16, 24, 0},
+        {32, 48, 0, 0, 2, 16, 24, 1},    {32, 48, 0, 0, 2, 16, 24, 0},  {32, 48, 0, 0, 2, 16, 24, 1},
+        {96, 160, 0, 0, 1, 96, 160, 0},  {16, 16, 0, 0, 4, 16, 16, 0},  {32, 64, 0, 0, 1, 32, 48, 0},
+        {32, 48, 0, 0, 1, 32, 48, 0}};
+    pydnet_workspace *ws = NULL;
+    pydnet_error error;
+    CHECK_OK(pydnet_workspace_create(model, &ws, &error), &error);
+    for (size_t i = 0; i < sizeof passes / sizeof passes[0] && ws != NULL; i++) {
+        const int32_t *q = passes[i];
+        const int32_t h = q[0], w = q[1], nh = q[2] ? q[2] : h, nw = q[3] ? q[3] : w;
+        const int32_t level = q[4], oh = q[5], ow = q[6];
+        const size_t n = (size_t)oh * ow;
+        uint8_t *rgb = xmalloc((size_t)h * w * 3);
+        gen_image_u8(h, w, 70 + i, rgb);
+        float *image = to_float(rgb, (size_t)h * w * 3);
+        float *reused = xmalloc(n * sizeof(float)), *fresh = xmalloc(n * sizeof(float));
+        pydnet_workspace *other = NULL;
+        CHECK_OK(pydnet_workspace_create(model, &other, &error), &error);
+        if (q[7]) { /* the hook needs the network's size: no resize in these passes */
+            int views = 0, fresh_views = 0;
+            CHECK_OK(pydnet_infer_with_hook(model, ws, image, h, w, level, reused, oh, ow,
+                                            count_view, &views, &error),
+                     &error);
+            CHECK_OK(pydnet_infer_with_hook(model, other, image, h, w, level, fresh, oh, ow,
+                                            count_view, &fresh_views, &error),
+                     &error);
+            CHECK_MSG(views == fresh_views && views > 0, "pass %zu: %d views, a fresh one %d", i,
+                      views, fresh_views);
+        } else {
+            const pydnet_frame frame = {rgb, h, w, 0, PYDNET_FORMAT_RGB_U8};
+            CHECK_OK(pydnet_infer_frame(model, ws, &frame, nh, nw, level, reused, oh, ow, &error),
+                     &error);
+            CHECK_OK(pydnet_infer_frame(model, other, &frame, nh, nw, level, fresh, oh, ow,
+                                        &error),
+                     &error);
+        }
+        CHECK_MSG(memcmp(reused, fresh, n * sizeof(float)) == 0,
+                  "pass %zu (%dx%d -> %dx%d, level %d, %dx%d out, hook %d): a reused workspace "
+                  "gives another result",
+                  i, (int)h, (int)w, (int)nh, (int)nw, (int)level, (int)oh, (int)ow, (int)q[7]);
+        pydnet_workspace_free(other);
+        free(rgb);
+        free(image);
+        free(reused);
+        free(fresh);
+    }
+    pydnet_workspace_free(ws);
+    pydnet_free(model);
+}
+
 static void test_weights_size(void) {
     CHECK(pydnet_weights_size(NULL) == 0);
     pydnet_model *im2col = load_arch_conv("pydnet", 4, GEN_LAYOUT_CANONICAL, PYDNET_ISA_AUTO, 1,
@@ -819,6 +886,7 @@ const test_case model_tests[] = {
     {"isas_match_scalar", test_isas_match_scalar},
     {"threads_and_layouts_agree", test_threads_and_layouts_agree},
     {"workspace_reuse", test_workspace_reuse},
+    {"workspace_plan_cache", test_workspace_plan_cache},
     {"concurrent_inference", test_concurrent_inference},
     {"frame_formats", test_frame_formats},
     {"frame_resized", test_frame_resized},
