@@ -22,7 +22,9 @@ static float float_of(uint32_t b) {
 }
 
 /* b where mask is all ones, a where it is zero. */
-static uint32_t select_bits(uint32_t mask, uint32_t b, uint32_t a) { return (b & mask) | (a & ~mask); }
+static uint32_t select_bits(uint32_t mask, uint32_t b, uint32_t a) {
+    return (b & mask) | (a & ~mask);
+}
 
 /* scale * sigmoid(x) in arithmetic and integer selections alone, with no branch, call or float
  * comparison, so that the compiler vectorises the head's loop (a float comparison may trap on NaN,

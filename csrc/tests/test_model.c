@@ -406,35 +406,6 @@ static void test_threads_and_layouts_agree(void) {
 }
 
 /* One workspace through growing and shrinking sizes gives what a fresh one gives. */
-static void test_workspace_reuse(void) {
-    pydnet_model *model = load_arch("small", 5, GEN_LAYOUT_CANONICAL, PYDNET_ISA_AUTO, 2);
-    if (model == NULL) {
-        return;
-    }
-    const int32_t sizes[][3] = {{32, 48, 1}, {96, 160, 2}, {16, 16, 4}, {64, 128, 1}, {32, 48, 3}};
-    pydnet_workspace *ws = NULL;
-    pydnet_error error;
-    CHECK_OK(pydnet_workspace_create(model, &ws, &error), &error);
-    for (size_t i = 0; i < sizeof sizes / sizeof sizes[0] && ws != NULL; i++) {
-        const int32_t h = sizes[i][0], w = sizes[i][1], level = sizes[i][2];
-        uint8_t *rgb = xmalloc((size_t)h * w * 3);
-        gen_image_u8(h, w, 40 + i, rgb);
-        float *image = to_float(rgb, (size_t)h * w * 3);
-        float *reused = xmalloc((size_t)h * w * sizeof(float));
-        CHECK_OK(pydnet_infer(model, ws, image, h, w, level, reused, h, w, &error), &error);
-        float *fresh = infer_float(model, image, h, w, level, h, w);
-        CHECK_MSG(max_abs_diff(reused, fresh, (size_t)h * w) == 0.0,
-                  "%dx%d level %d: a reused workspace gives another result", (int)h, (int)w,
-                  (int)level);
-        free(rgb);
-        free(image);
-        free(reused);
-        free(fresh);
-    }
-    pydnet_workspace_free(ws);
-    pydnet_free(model);
-}
-
 /* One thread of test_concurrent_inference: five inferences on its own workspace. */
 typedef struct concurrent_run {
     const pydnet_model *model;
@@ -800,21 +771,25 @@ static void count_view(void *user_data, const pydnet_tensor_view *view) {
     (*(int *)user_data)++;
 }
 
-/* A workspace keeps the plan of its last pass: every change of what the plan depends on (the
- * network size, level, output size, a resized frame, a layer hook's unfused pass) must plan anew,
- * and the same one twice must reuse it. Each pass of one workspace against a fresh workspace's. */
-static void test_workspace_plan_cache(void) {
+/* One workspace through passes of every size, level and output size, against a fresh
+ * workspace's each: it grows, and it keeps the plan of its last pass, so every change of what the
+ * plan depends on (the network size, level, output size, a resized frame, a layer hook's unfused
+ * pass) must plan anew, and the same pass twice must reuse it. */
+static void test_workspace_reuse(void) {
     pydnet_model *model = load_arch("small", 9, GEN_LAYOUT_CANONICAL, PYDNET_ISA_AUTO, 2);
     if (model == NULL) {
         return;
     }
     /* frame h, w; network h, w (0: the frame's); level; output h, w; layer hook */
     const int32_t passes[][8] = {
-        {32, 48, 0, 0, 1, 32, 48, 0},    {32, 48, 0, 0, 1, 32, 48, 0},  {32, 48, 0, 0, 2, 32, 48, 0},
-        {32, 48, 0, 0, 2, 16, 24, 0},    {40, 56, 32, 48, 2, 16, 24, 0}, {40, 56, 32, 48, 2, 16, 24, 0},
-        {32, 48, 0, 0, 2, 16, 24, 1},    {32, 48, 0, 0, 2, 16, 24, 0},  {32, 48, 0, 0, 2, 16, 24, 1},
-        {96, 160, 0, 0, 1, 96, 160, 0},  {16, 16, 0, 0, 4, 16, 16, 0},  {32, 64, 0, 0, 1, 32, 48, 0},
-        {32, 48, 0, 0, 1, 32, 48, 0}};
+        {32, 48, 0, 0, 1, 32, 48, 0}, {32, 48, 0, 0, 1, 32, 48, 0},
+        {32, 48, 0, 0, 2, 32, 48, 0}, {32, 48, 0, 0, 2, 16, 24, 0},
+        {40, 56, 32, 48, 2, 16, 24, 0}, {40, 56, 32, 48, 2, 16, 24, 0},
+        {32, 48, 0, 0, 2, 16, 24, 1}, {32, 48, 0, 0, 2, 16, 24, 0},
+        {32, 48, 0, 0, 2, 16, 24, 1}, {96, 160, 0, 0, 2, 96, 160, 0},
+        {96, 160, 0, 0, 1, 96, 160, 0}, {16, 16, 0, 0, 4, 16, 16, 0},
+        {64, 128, 0, 0, 1, 64, 128, 0}, {32, 64, 0, 0, 1, 32, 48, 0},
+        {32, 48, 0, 0, 3, 32, 48, 0}};
     pydnet_workspace *ws = NULL;
     pydnet_error error;
     CHECK_OK(pydnet_workspace_create(model, &ws, &error), &error);
@@ -886,7 +861,6 @@ const test_case model_tests[] = {
     {"isas_match_scalar", test_isas_match_scalar},
     {"threads_and_layouts_agree", test_threads_and_layouts_agree},
     {"workspace_reuse", test_workspace_reuse},
-    {"workspace_plan_cache", test_workspace_plan_cache},
     {"concurrent_inference", test_concurrent_inference},
     {"frame_formats", test_frame_formats},
     {"frame_resized", test_frame_resized},
