@@ -1,6 +1,5 @@
 /* The disparity heads, on channel 0 only (channel 1, the right disparity, is used in training
  * alone): scale * sigmoid (PyD-Net, IROS 2018) and scale * relu (PyDNet2, T-ITS). */
-#include <math.h>
 #include <string.h>
 
 #include "../src/threadpool.h" /* pyd_threadpool_run: the entry points that take a thread count */

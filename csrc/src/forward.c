@@ -302,7 +302,7 @@ static int all_finite(const float *values, size_t n) {
 
 /* Rows a task of the finite check of a float frame: 24 K floats of a 512-wide one. The frame
  * comes from memory, so the threads' scans overlap their loads (60 us on one thread at 256x512,
- * a tenth of a level-3 pass). */
+ * about 1% of a level-3 pass). */
 #define FINITE_ROWS 16
 
 typedef struct finite_job {
