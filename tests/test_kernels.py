@@ -195,8 +195,10 @@ def run_conv3x3(
     out_offset=0,
     lead=0,
     winograd=0,
+    ws=False,
 ):
-    """Runs the convolution on the kernel: im2col, or with winograd = 2, 4 or 6 Winograd F(m, 3).
+    """Runs the convolution on the kernel: im2col, or with winograd = 2, 4 or 6 Winograd F(m, 3)
+    (ws: by the weights-stationary schedule).
     The input is the channel slice [in_offset, in_offset + Cin) of a
     buffer with in_stride = Cin + in_extra (other channels NaN); the output is written to channels
     [out_offset, out_offset + Cout) of a buffer with out_stride = Cout + out_extra, starting `lead`
@@ -222,11 +224,12 @@ def run_conv3x3(
     weights = np.ascontiguousarray(w, np.float32)
     bias = np.ascontiguousarray(b, np.float32)
     if winograd:
-        status = lib.pyd_conv3x3_winograd_run(
+        run = lib.pyd_conv3x3_winograd_ws_run if ws else lib.pyd_conv3x3_winograd_run
+        status = run(
             winograd, kernel.index, shape, fptr(inbuf, in_offset), fptr(weights), fptr(bias),
             fptr(outbuf, lead + out_offset), threads,
         )  # fmt: skip
-        assert status == 0, f"pyd_conv3x3_winograd_run({winograd}, {kernel.name}) failed"
+        assert status == 0, f"Winograd F({winograd}, 3) (ws {ws}) on {kernel.name} failed"
     else:
         status = lib.pyd_conv3x3_run(
             kernel.index,
@@ -349,6 +352,36 @@ def test_winograd_blocks_and_tail(kernel, m):
     float64 direct convolution, and the same bits at 1, 2 and 3 threads."""
     x, wt, b = conv_case(6100 + m, 61, 100, 24, 40)
     check_conv(kernel, x, wt, b, 1, "torch", LEAKY, 0.2, threads=(1, 2, 3), winograd=m)
+
+
+# Small maps (whole and partial tiles, fewer tiles than a micro-kernel's rows), channel counts
+# that make one output block or several, the last one partial.
+WS_CASES = [(4, 8, 104, 96), (8, 16, 136, 96), (5, 7, 24, 40), (16, 32, 96, 64), (3, 3, 13, 8)]
+
+
+@pytest.mark.parametrize("m", [2, 4, 6])
+@pytest.mark.parametrize("kernel", KERNEL_PARAMS)
+def test_winograd_ws_schedule(kernel, m):
+    """The weights-stationary schedule of small maps against the float64 direct convolution, and
+    bit for bit the tile schedule's output at 1 to 4 threads (the same arithmetic, split by
+    output block and by tiles), in dense and sliced buffers (nothing outside the slice
+    written)."""
+    for i, (h, w, cin, cout) in enumerate(WS_CASES):
+        x, wt, b = conv_case(7000 + 10 * m + i, h, w, cin, cout)
+        activation, alpha = ACTIVATIONS[i % len(ACTIVATIONS)]
+        acc, absacc = conv3x3_ref(x, wt, b, 1, 1, 1, h, w)
+        ref = leaky(acc, activation, alpha)
+        tol = dot_tolerance(absacc, 9 * cin) * WINOGRAD_ERROR_FACTOR[m]
+        for layout in ({}, dict(in_extra=5, in_offset=3, out_extra=6, out_offset=2, lead=3)):
+            args = dict(stride=1, pad_top=1, pad_left=1, out_h=h, out_w=w,
+                        activation=activation, alpha=alpha, winograd=m, **layout)  # fmt: skip
+            tiles, _ = run_conv3x3(kernel, x, wt, b, threads=1, **args)
+            for t in (1, 2, 3, 4):
+                got, _ = run_conv3x3(kernel, x, wt, b, threads=t, ws=True, **args)
+                assert np.all(np.abs(got - ref) <= tol), (h, w, cin, cout, t)
+                assert np.array_equal(got.view(np.uint32), tiles.view(np.uint32)), (
+                    f"{h}x{w} {cin}->{cout}, {t} threads: not the tile schedule's bits"
+                )
 
 
 @pytest.mark.parametrize("m", [2, 4, 6])
@@ -1336,6 +1369,7 @@ COVERED = {
     "pyd_deconv2x2_pack_weights": "test_deconv2x2_pack_weights_layout",
     "pyd_deconv2x2s2_run": "test_deconv2x2s2_sweep",
     "pyd_conv3x3_winograd_run": "test_winograd_sweep",
+    "pyd_conv3x3_winograd_ws_run": "test_winograd_ws_schedule",
     "pyd_conv3x3_channel0_run": "test_conv3x3_channel0",
     "pyd_deconv2x2s2": "test_deconv2x2s2_sweep",
     "pyd_resize_bilinear": "test_resize_bilinear",

@@ -74,6 +74,10 @@ int32_t pyd_gemm_ukernel_run(int32_t ukernel, size_t mr, size_t nr, size_t k, co
 int32_t pyd_conv3x3_winograd_run(int32_t m, int32_t ukernel, const pyd_conv3x3_shape *shape,
                                  const float *input, const float *weights_oihw, const float *bias,
                                  float *output, int32_t threads);
+/* The same by the weights-stationary schedule of small maps (pyd_wino_ws_job). For tests. */
+int32_t pyd_conv3x3_winograd_ws_run(int32_t m, int32_t ukernel, const pyd_conv3x3_shape *shape,
+                                    const float *input, const float *weights_oihw,
+                                    const float *bias, float *output, int32_t threads);
 
 /* Packs ConvTranspose2d weights [cin][cout][2][2] into [ci][(dy, dx, co)]. */
 void pyd_deconv2x2_pack_weights(int32_t in_channels, int32_t out_channels,
@@ -284,6 +288,41 @@ typedef struct pyd_wino_job {
 } pyd_wino_job;
 size_t pyd_wino_job_init(pyd_wino_job *job, int threads);
 void pyd_wino_task(void *job, uint32_t thread, size_t task);
+
+/* The weights-stationary schedule of a Winograd layer on a small map, where the tile schedule's
+ * every task reads all the transformed weights (1.3 MB at level 4, 96 channels, F(4,3)) from
+ * beyond L2, and 2 threads made 6 such tasks of 32 tiles: an input job transforms the whole
+ * layer's input into v (pyd_wino_ws_input_floats, in the step's weights buffer), then a task
+ * per output block of nr channels (and split of the tiles, when the blocks are fewer than two a
+ * thread) transforms that block's weights into its thread's scratch, where they stay while it
+ * runs every tile of its split against them, and writes the block's channels. The same
+ * arithmetic as the tile schedule, so the same results, bit for bit. pyd_wino_ws_chosen: whether
+ * a layer's transformed weights outweigh its transformed input (what each task of either schedule
+ * reads whole) and this schedule fits the scratch the tile schedule has
+ * (pyd_wino_scratch_floats). */
+int pyd_wino_ws_chosen(int32_t m, int32_t height, int32_t width, int32_t in_channels,
+                       int32_t out_channels, const pyd_gemm_ukernel *ukernel);
+size_t pyd_wino_ws_input_floats(int32_t m, int32_t height, int32_t width, int32_t in_channels,
+                                uint32_t mr);
+
+typedef struct pyd_wino_ws_job {
+    const pyd_wino_transforms *transforms;
+    const pyd_conv3x3_shape *shape;
+    const pyd_gemm_ukernel *ukernel;
+    const float *input;
+    const float *raw;           /* pyd_wino_pack_raw */
+    const float *bias;
+    float *output;
+    float *v;                   /* pyd_wino_ws_input_floats */
+    float *scratch;             /* a thread's: at least pyd_wino_scratch_floats, scratch_stride
+                                   apart (the more, the larger the chunks of tiles) */
+    size_t scratch_stride;
+    size_t splits, split_tiles, chunk_tiles;    /* set by pyd_wino_ws_init */
+} pyd_wino_ws_job;
+size_t pyd_wino_ws_input_init(const pyd_wino_ws_job *job);
+void pyd_wino_ws_input_task(void *job, uint32_t thread, size_t task);
+size_t pyd_wino_ws_init(pyd_wino_ws_job *job, int threads);
+void pyd_wino_ws_task(void *job, uint32_t thread, size_t task);
 
 /* The 3x3 convolution to one output channel (conv3x3_channel0.c): at a pass's output level, a
  * sigmoid or relu head reads channel 0 of the level's last layer (disp6) and nothing reads its

@@ -55,6 +55,7 @@ static float *buffer_at(const run_context *rc, uint64_t offset) {
 typedef union step_job {
     pyd_conv3x3_job conv;
     pyd_wino_job wino;
+    pyd_wino_ws_job ws;
     pyd_channel0_job channel0;
     pyd_deconv2x2_job deconv;
     pyd_head_job head;
@@ -90,7 +91,7 @@ static const float *step_weights(const run_context *rc, const pyd_step *st) {
     if (st->dot != NULL) {
         return c->channel0;
     }
-    if (c->winograd == NULL) {
+    if (c->winograd == NULL || st->ws) {
         return c->packed;
     }
     const pydnet_model *m = rc->model;
@@ -120,6 +121,15 @@ static void run_conv(const run_context *rc, const pyd_step *st, const float *wei
                                           .scratch_stride = scratch_stride};
         pyd_threadpool_parallelize(m->pool, pyd_channel0_task, &job,
                                    pyd_channel0_job_init(&job.channel0, m->threads));
+    } else if (st->ws) {
+        job.ws = (pyd_wino_ws_job){.transforms = c->winograd, .shape = s, .ukernel = c->ukernel,
+                                   .input = in, .raw = weights, .bias = c->bias, .output = out,
+                                   .v = buffer_at(rc, st->weights), .scratch = scratch,
+                                   .scratch_stride = scratch_stride};
+        pyd_threadpool_parallelize(m->pool, pyd_wino_ws_input_task, &job,
+                                   pyd_wino_ws_input_init(&job.ws));
+        pyd_threadpool_parallelize(m->pool, pyd_wino_ws_task, &job,
+                                   pyd_wino_ws_init(&job.ws, m->threads));
     } else if (c->winograd != NULL) {
         job.wino = (pyd_wino_job){.transforms = c->winograd, .shape = s, .ukernel = c->ukernel,
                                   .input = in, .packed = weights, .bias = c->bias,

@@ -528,9 +528,18 @@ void pyd_make_plan(const pydnet_model *m, int32_t height, int32_t width, int32_t
         use(&l, st->out, from, to);
         const pyd_conv_layer *c = st->kind == PYD_STEP_CONV && st->dot == NULL ? st->conv : NULL;
         if (c != NULL && c->algorithm != PYD_CONV_ALGORITHM_IM2COL) {
-            /* in 64 bits, as every region: on a 32-bit target the product could wrap */
-            const uint64_t floats = pyd_wino_packed_floats((int32_t)c->algorithm, c->in_channels,
-                                                           c->out_channels, c->ukernel->nr);
+            /* A small map's layer outside a group transforms its input into the buffer, not its
+             * weights (pyd_wino_ws_job); in 64 bits, as every region: on a 32-bit target the
+             * product could wrap. */
+            const int32_t a = (int32_t)c->algorithm;
+            st->ws = g == NULL && pyd_wino_ws_chosen(a, st->out_height, st->out_width,
+                                                     c->in_channels, c->out_channels,
+                                                     c->ukernel);
+            const uint64_t floats =
+                st->ws ? pyd_wino_ws_input_floats(a, st->out_height, st->out_width,
+                                                  c->in_channels, c->ukernel->mr)
+                       : pyd_wino_packed_floats(a, c->in_channels, c->out_channels,
+                                                c->ukernel->nr);
             st->weights = ref(new_region(&l, floats * sizeof(float)), 0);
             use(&l, st->weights, from, to);
         }

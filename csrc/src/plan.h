@@ -37,7 +37,10 @@ typedef struct pyd_step {
     int32_t out_height, out_width, out_channels, out_stride;
     int32_t pad_top, pad_left;          /* PYD_STEP_CONV */
     uint64_t weights;                   /* a Winograd PYD_STEP_CONV: the workspace offset where
-                                           the pass transforms its layer's weights */
+                                           the pass transforms its layer's weights (ws: its
+                                           input) */
+    int32_t ws;                         /* a Winograd step by the weights-stationary schedule
+                                           (pyd_wino_ws_job) */
     int32_t activation;                 /* a pyd_activation */
     int64_t macs;                       /* multiply-accumulates */
     int32_t group;                      /* its pyd_band_group in the plan, or -1 */

@@ -46,6 +46,8 @@ static void record_layer(void *state, const pyd_step *step, const float *data, d
             char band[24] = "";
             if (step->group >= 0) {
                 snprintf(band, sizeof band, ", band %d", (int)ps->plan->groups[step->group].band);
+            } else if (step->ws) {
+                snprintf(band, sizeof band, ", by block");
             }
             snprintf(row->kernel, sizeof row->kernel, "%s%s%s%s", step->algorithm,
                      *shape != '\0' ? " " : "", shape, band);

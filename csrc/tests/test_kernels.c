@@ -224,8 +224,9 @@ static pyd_conv3x3_shape make_shape(const conv_case *cc, int32_t out_h, int32_t 
     return s;
 }
 
-/* One convolution on micro-kernel u: im2col (m = 0) or Winograd F(m, 3), vs the naive one. */
-static void conv_case_run(int32_t u, int32_t m, const conv_case *cc, int32_t threads,
+/* One convolution on micro-kernel u: im2col (m = 0) or Winograd F(m, 3) (ws: by the
+ * weights-stationary schedule), vs the naive one. */
+static void conv_case_run(int32_t u, int32_t m, int ws, const conv_case *cc, int32_t threads,
                           uint64_t *state) {
     const int32_t out_h = (cc->in_h + cc->pad_top + cc->pad_bottom - 3) / cc->stride + 1;
     const int32_t out_w = (cc->in_w + cc->pad_left + cc->pad_right - 3) / cc->stride + 1;
@@ -270,10 +271,12 @@ static void conv_case_run(int32_t u, int32_t m, const conv_case *cc, int32_t thr
     const float alpha = 0.2f;
     const pyd_conv3x3_shape s = make_shape(cc, out_h, out_w, alpha);
     naive_conv3x3(cc, out_h, out_w, in, w, bias, alpha, ref, mag);
-    const int32_t status = m == 0 ? pyd_conv3x3_run(u, &s, raw, w, bias, out, threads)
-                                  : pyd_conv3x3_winograd_run(m, u, &s, raw, w, bias, out, threads);
-    int ok = CHECK_MSG(status == 0, "%s F%d: refused a %dx%dx%d convolution",
-                       pyd_gemm_ukernel_name(u), (int)m, cc->in_h, cc->in_w, cc->cin);
+    const int32_t status =
+        m == 0 ? pyd_conv3x3_run(u, &s, raw, w, bias, out, threads)
+        : ws   ? pyd_conv3x3_winograd_ws_run(m, u, &s, raw, w, bias, out, threads)
+               : pyd_conv3x3_winograd_run(m, u, &s, raw, w, bias, out, threads);
+    int ok = CHECK_MSG(status == 0, "%s F%d (ws %d): refused a %dx%dx%d convolution",
+                       pyd_gemm_ukernel_name(u), (int)m, ws, cc->in_h, cc->in_w, cc->cin);
     for (size_t p = 0; p < out_pixels && ok; p++) {
         for (int32_t c = 0; c < cc->out_stride && ok; c++) {
             const float got = out[p * cc->out_stride + c];
@@ -342,7 +345,7 @@ static void test_conv3x3(void) {
         }
         for (size_t i = 0; i < sizeof cases / sizeof cases[0]; i++) {
             for (int32_t threads = 1; threads <= 2; threads++) {
-                conv_case_run(u, 0, &cases[i], threads, &state);
+                conv_case_run(u, 0, 0, &cases[i], threads, &state);
             }
         }
         ran++;
@@ -350,8 +353,9 @@ static void test_conv3x3(void) {
     CHECK(ran >= 1);
 }
 
-/* Winograd F(2,3), F(4,3) and F(6,3) (stride 1, float input) on every micro-kernel: map sizes
- * below, at and past the tile, channel slices, the 8x16 maps F(2,3) runs in PyD-Net. */
+/* Winograd F(2,3), F(4,3) and F(6,3) (stride 1, float input) on every micro-kernel, by both
+ * schedules, at 1 to 3 threads: map sizes below, at and past the tile, channel slices, the 8x16
+ * maps F(2,3) runs in PyD-Net. */
 static void test_conv3x3_winograd(void) {
     const conv_case cases[] = {
         {1, 1, 2, 2, 3, 3, 1, 1, 1, 1, 1, 0, 0, 0},
@@ -372,8 +376,9 @@ static void test_conv3x3_winograd(void) {
         }
         for (int32_t m = 2; m <= 6; m += 2) {
             for (size_t i = 0; i < sizeof cases / sizeof cases[0]; i++) {
-                for (int32_t threads = 1; threads <= 2; threads++) {
-                    conv_case_run(u, m, &cases[i], threads, &state);
+                for (int32_t threads = 1; threads <= 3; threads++) {
+                    conv_case_run(u, m, 0, &cases[i], threads, &state);
+                    conv_case_run(u, m, 1, &cases[i], threads, &state);
                 }
             }
         }
