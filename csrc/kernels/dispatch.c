@@ -147,16 +147,22 @@ int32_t pyd_best_isa(void) {
 
 const pyd_gemm_ukernel *pyd_select_gemm(int32_t isa, int32_t out_channels) {
     /* The ISA's micro-kernel that pads the output channels least; on a tie the wider one (fewer
-     * weight loads per multiply-add). */
+     * weight loads per multiply-add), then the ISA's own. AVX-512 also takes AVX2's kernels,
+     * which every AVX-512 CPU runs: on 8 output channels its 16-wide ones do half their
+     * multiply-adds for nothing (the level-2 decoder's disp6 and upsampler took 1.25-1.6x the
+     * 12x8 AVX2 kernel's time on a Zen 4, one thread). */
+    const int32_t also = isa == PYDNET_ISA_AVX512 ? PYDNET_ISA_AVX2 : isa;
     const pyd_gemm_ukernel *best = NULL;
     size_t best_padded = 0;
     for (int32_t i = 0; i < UKERNEL_COUNT; i++) {
         const pyd_gemm_ukernel *uk = &ukernels[i];
-        if (uk->isa != isa) {
+        if (uk->isa != isa && uk->isa != also) {
             continue;
         }
         const size_t padded = ((size_t)out_channels + uk->nr - 1) / uk->nr * uk->nr;
-        if (best == NULL || padded < best_padded || (padded == best_padded && uk->nr > best->nr)) {
+        if (best == NULL || padded < best_padded ||
+            (padded == best_padded &&
+             (uk->nr > best->nr || (uk->nr == best->nr && uk->isa == isa && best->isa != isa)))) {
             best = uk;
             best_padded = padded;
         }
