@@ -214,9 +214,9 @@ def test_plan_sets_the_bands_of_chains():
     assert band_rows(default) == dict.fromkeys(decoder1, 18)
     plan = "L1.estimator=rows7,L2.estimator=rows8,pyramid.conv1=rows5,pyramid.conv2=rows3"
     banded = pydnet_engine.load_bytes(model_bytes(), threads=2, plan=plan)
-    # The rule runs F(6,3) from 96 pixels a side, from 64 with AVX2 (prepack.c): the 64x128
-    # maps of conv2b and the level-2 decoder take 6-row tiles there, else 4-row ones.
-    level2_tile = 6 if default.isa == "avx2" else 4
+    # The rule runs F(6,3) from 96 pixels a side, from 64 with AVX2 and AVX-512 (prepack.c):
+    # the 64x128 maps of conv2b and the level-2 decoder take 6-row tiles there, else 4-row ones.
+    level2_tile = 6 if default.isa in ("avx2", "avx512") else 4
     want = dict.fromkeys(decoder1, 12)  # F(6,3): whole 6-row tiles
     want |= {f"L2.estimator.disp{j}": 2 * level2_tile for j in range(3, 7)}
     want |= {"pyramid.conv1a": 6, "pyramid.conv1b": 6}  # conv1b runs F(6,3)

@@ -22,7 +22,13 @@
  * (conv2b and the level-2 decoder) took 3-5% less time for whole level-1 and level-2 passes
  * on one and on two threads (100 calls of each alternating), for 1.5 MB more transformed
  * weights (then kept from the load); F(6,3) at 32 and Winograd at 8 a side gained at most 1-3%
- * there, for 1.7 and 4.1 MB more.
+ * there, for 1.7 and 4.1 MB more. With AVX-512 too: on a Zen 5 EPYC the 64x128 layers took
+ * 0.82-0.91x their F(4,3) time on one and two threads (tools/profile.py, the least of 6-8
+ * alternating rounds), whole level-2 passes 0.91x on one thread and 0.98x on two (`pydnet
+ * --repeat 20`, 6 alternating rounds), for 0.6 MB more peak memory at level 1, and on a Zen 4
+ * the layers 0.87-0.93x; at 32 a side F(6,3) was 1-5% slower on two threads. (The Intel Xeon
+ * measurement that set 96 was made before the transforms ran inside tiles as straight-line code,
+ * and not repeated since.) NEON and the portable kernels, unmeasured, keep 96.
  * F(2,3) (16 floats a kernel instead of 36, and tiles enough for the micro-kernel's rows) takes
  * the 8-a-side maps (conv5b and the level-5 decoder) on AVX2: on the Zen 3 EPYC those layers
  * took 0.66-0.82x their im2col time on one thread and 0.81-1.00x on two (tools/profile.py, 6
@@ -35,7 +41,8 @@ static pyd_conv_algorithm choose_algorithm(const pydnet_model *m, const pyd_conv
         return PYD_CONV_ALGORITHM_IM2COL;
     }
     const int32_t h = m->info.input_height >> c->level, w = m->info.input_width >> c->level;
-    const int32_t side = h < w ? h : w, f6_side = m->isa == PYDNET_ISA_AVX2 ? 64 : 96;
+    const int32_t side = h < w ? h : w, f6_side =
+        m->isa == PYDNET_ISA_AVX2 || m->isa == PYDNET_ISA_AVX512 ? 64 : 96;
     switch (m->conv) {
     case PYDNET_CONV_WINOGRAD_F4: return PYD_CONV_ALGORITHM_WINOGRAD_F4;
     case PYDNET_CONV_WINOGRAD_F6: return PYD_CONV_ALGORITHM_WINOGRAD_F6;
