@@ -206,8 +206,9 @@ size_t pyd_conv3x3_job_init(pyd_conv3x3_job *job, int threads) {
         return 0; /* an empty map (only pyd_conv3x3_run can ask for one): nothing to do */
     }
     /* Column stacks where a row's last tile pads it by at most an eighth: the stack wastes those
-     * pixels' multiply-adds but reads each input row once (conv1a, 3 channels, took 0.47x the
-     * tile-panel time at 256x512 on a Zen 4: 28-pixel tiles padding its 256-pixel rows by 9%). */
+     * pixels' multiply-adds but reads each input row once (conv1a, 3 channels, took 0.41x the
+     * tile-panel time at 256x512 on a Zen 5 and 0.47x on a Zen 4, one thread: 28-pixel tiles
+     * padding its 256-pixel rows by 9%). */
     if (8 * (row_tiles * mr - width) <= width) {
         /* Column stacks, a task a segment of a row: the longest that fits the scratch, cut into
          * equal segments until there are four tasks a thread where the layer has the rows. */

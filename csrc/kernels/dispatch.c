@@ -149,8 +149,9 @@ const pyd_gemm_ukernel *pyd_select_gemm(int32_t isa, int32_t out_channels) {
     /* The ISA's micro-kernel that pads the output channels least; on a tie the wider one (fewer
      * weight loads per multiply-add), then the ISA's own. AVX-512 also takes AVX2's kernels,
      * which every AVX-512 CPU runs: on 8 output channels its 16-wide ones do half their
-     * multiply-adds for nothing (the level-2 decoder's disp6 and upsampler took 1.25-1.6x the
-     * 12x8 AVX2 kernel's time on a Zen 4, one thread). */
+     * multiply-adds for nothing (with AVX2's 12x8 the upsamplers took 0.67-0.91x their time and
+     * the decoders' 8-channel last layers 0.75-1.05x on a Zen 5, one thread, tools/profile.py;
+     * those layers 0.54-0.97x on a Zen 4). */
     const int32_t also = isa == PYDNET_ISA_AVX512 ? PYDNET_ISA_AVX2 : isa;
     const pyd_gemm_ukernel *best = NULL;
     size_t best_padded = 0;

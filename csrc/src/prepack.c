@@ -41,8 +41,8 @@ static pyd_conv_algorithm choose_algorithm(const pydnet_model *m, const pyd_conv
         return PYD_CONV_ALGORITHM_IM2COL;
     }
     const int32_t h = m->info.input_height >> c->level, w = m->info.input_width >> c->level;
-    const int32_t side = h < w ? h : w, f6_side =
-        m->isa == PYDNET_ISA_AVX2 || m->isa == PYDNET_ISA_AVX512 ? 64 : 96;
+    const int32_t side = h < w ? h : w;
+    const int32_t f6_side = m->isa == PYDNET_ISA_AVX2 || m->isa == PYDNET_ISA_AVX512 ? 64 : 96;
     switch (m->conv) {
     case PYDNET_CONV_WINOGRAD_F4: return PYD_CONV_ALGORITHM_WINOGRAD_F4;
     case PYDNET_CONV_WINOGRAD_F6: return PYD_CONV_ALGORITHM_WINOGRAD_F6;
