@@ -1187,7 +1187,7 @@ UKERNEL_CASES = [
     pytest.param(k, mr, nr, kk, id=f"{k.name}-{mr}x{nr}-k{kk}", marks=p.marks)
     for p, k in zip(KERNEL_PARAMS, CONV_KERNELS)
     if k.index >= 0
-    for mr in sorted({1, k.mr - 1, k.mr} - {0})
+    for mr in sorted({1, k.mr // 2 + 1, k.mr - 1, k.mr} - {0})  # tail-tile variants among them
     for nr in sorted({1, k.nr - 1, k.nr} - {0})
     for kk in (1, 9, 37)
 ]
@@ -1196,7 +1196,7 @@ UKERNEL_CASES = [
 @pytest.mark.parametrize("activation,alpha", ACTIVATIONS[:2], ids=ACT_IDS[:2])
 @pytest.mark.parametrize("ukernel,mr,nr,k", UKERNEL_CASES)
 def test_gemm_ukernel(ukernel, mr, nr, k, activation, alpha):
-    """C[mr][nr] = act(bias + A B) for tiles at, one below and far below MR x NR: A has MR readable
+    """C[mr][nr] = act(bias + A B) for tiles at, below and far below MR x NR: A has MR readable
     rows of lda floats, B is [k][NR] and bias [NR], 64-byte aligned with zeros past nr. Exactly
     the mr x nr block of C (leading dimension ldc > NR) is written."""
     MR, NR = ukernel.mr, ukernel.nr

@@ -110,14 +110,14 @@ static void test_gemm_ukernels(void) {
             continue;
         }
         const size_t MR = (size_t)pyd_gemm_ukernel_mr(u), NR = (size_t)pyd_gemm_ukernel_nr(u);
-        const size_t mrs[] = {1, MR > 2 ? MR - 1 : 1, MR};
+        /* Every mr: the kernels compile a variant for each few rows of a tail tile. */
         const size_t nrs[] = {1, NR > 2 ? NR / 2 + 1 : 1, NR > 2 ? NR - 1 : 1, NR};
         int cases = 0;
-        for (size_t i = 0; i < sizeof mrs / sizeof mrs[0]; i++) {
+        for (size_t mr = 1; mr <= MR; mr++) {
             for (size_t j = 0; j < sizeof nrs / sizeof nrs[0]; j++) {
                 for (size_t kk = 0; kk < sizeof ks / sizeof ks[0]; kk++) {
                     for (int32_t act = 0; act < 2; act++) {
-                        gemm_case(u, mrs[i], nrs[j], ks[kk], act, &state);
+                        gemm_case(u, mr, nrs[j], ks[kk], act, &state);
                         cases++;
                     }
                 }
