@@ -192,6 +192,10 @@ static size_t stack_entries(size_t tiles, size_t mr, size_t stride) {
     return (tiles * mr - 1) * stride + 3;
 }
 
+/* Entries past those a row kernel may read: its last call rounds up to four pixels (three more
+ * at stride 2 or less). */
+#define ROWS_MARGIN 6u
+
 size_t pyd_conv3x3_job_init(pyd_conv3x3_job *job, int threads) {
     const pyd_conv3x3_shape *s = job->shape;
     const size_t width = (size_t)s->out_width, height = (size_t)s->out_height;
@@ -202,6 +206,7 @@ size_t pyd_conv3x3_job_init(pyd_conv3x3_job *job, int threads) {
     size_t tasks;
     job->segment_tiles = 0;
     job->groups = 1;
+    job->rows = NULL;
     if (pixels == 0) {
         return 0; /* an empty map (only pyd_conv3x3_run can ask for one): nothing to do */
     }
@@ -212,7 +217,13 @@ size_t pyd_conv3x3_job_init(pyd_conv3x3_job *job, int threads) {
     if (8 * (row_tiles * mr - width) <= width) {
         /* Column stacks, a task a segment of a row: the longest that fits the scratch, cut into
          * equal segments until there are four tasks a thread where the layer has the rows. */
-        const size_t fit = pyd_conv3x3_scratch_floats(s->in_channels, (uint32_t)mr) / (3 * cin);
+        /* A row kernel where there is one (at most 16 output channels: one block), its tiles
+         * rounded up to four pixels: stacks of ROWS_MARGIN entries more. */
+        job->rows = blocks == 1 ? pyd_select_conv_rows(job->ukernel, s->in_channels, s->stride)
+                                : NULL;
+        const size_t margin = job->rows != NULL ? ROWS_MARGIN : 0;
+        const size_t fit =
+            pyd_conv3x3_scratch_floats(s->in_channels, (uint32_t)mr) / (3 * cin) - margin;
         size_t segment = ((fit - 3) / (size_t)s->stride + 1) / mr;
         segment = segment < 1 ? 1 : segment > row_tiles ? row_tiles : segment;
         size_t per_row = div_up(row_tiles, segment);
@@ -277,7 +288,18 @@ void pyd_conv3x3_task(void *context, uint32_t thread, size_t task) {
         lda = (size_t)s->stride * 3 * cin;
         step = mr * lda;
         stack_columns(s, job->input, (int32_t)oy, (int32_t)ox * s->stride - s->pad_left,
-                      stack_entries(div_up(count, mr), mr, (size_t)s->stride), scratch);
+                      stack_entries(div_up(count, mr), mr, (size_t)s->stride) +
+                          (job->rows != NULL ? ROWS_MARGIN : 0),
+                      scratch);
+        if (job->rows != NULL) { /* one block of output channels (job init) */
+            const size_t rmr = job->rows->mr;
+            for (size_t p = 0; p < count; p += rmr) {
+                job->rows->fn(count - p < rmr ? count - p : rmr, cout, scratch + p * lda,
+                              job->packed, bias, job->output + (first + p) * ldc, ldc,
+                              s->activation, s->alpha);
+            }
+            return;
+        }
     } else {
         const size_t head = job->head_panels;
         first = part < head ? part * job->panel_pixels

@@ -14,10 +14,12 @@ static const pyd_gemm_ukernel ukernels[] = {
 #define PYD_GEMM_UKERNEL(isa, fn, mr, nr) {PYDNET_ISA_##isa, #fn, fn, mr, nr},
 #define PYD_WINO_TRANSFORMS(isa, suffix)
 #define PYD_DOT3X3(isa, suffix)
+#define PYD_CONV_ROWS(isa, fn, mr, nr, cin, stride)
 #include "kernels.inc"
 #undef PYD_GEMM_UKERNEL
 #undef PYD_WINO_TRANSFORMS
 #undef PYD_DOT3X3
+#undef PYD_CONV_ROWS
 };
 
 static const pyd_wino_transforms wino_transforms[] = {
@@ -30,25 +32,45 @@ static const pyd_wino_transforms wino_transforms[] = {
     {PYDNET_ISA_##isa, 6, pyd_wino6_input__##suffix, pyd_wino6_output__##suffix,                  \
      pyd_wino6_weights__##suffix},
 #define PYD_DOT3X3(isa, suffix)
+#define PYD_CONV_ROWS(isa, fn, mr, nr, cin, stride)
 #include "kernels.inc"
 #undef PYD_GEMM_UKERNEL
 #undef PYD_WINO_TRANSFORMS
 #undef PYD_DOT3X3
+#undef PYD_CONV_ROWS
 };
 
 static const pyd_dot3x3 dot3x3s[] = {
 #define PYD_GEMM_UKERNEL(isa, fn, mr, nr)
 #define PYD_WINO_TRANSFORMS(isa, suffix)
 #define PYD_DOT3X3(isa, suffix) {PYDNET_ISA_##isa, "pyd_dot3x3__" #suffix, pyd_dot3x3__##suffix},
+#define PYD_CONV_ROWS(isa, fn, mr, nr, cin, stride)
 #include "kernels.inc"
 #undef PYD_GEMM_UKERNEL
 #undef PYD_WINO_TRANSFORMS
 #undef PYD_DOT3X3
+#undef PYD_CONV_ROWS
+};
+
+/* An ISA may have none: the table starts with an entry that no lookup matches. */
+static const pyd_conv_rows conv_rows[] = {
+    {-1, "", NULL, 0, 0, 0, 0},
+#define PYD_GEMM_UKERNEL(isa, fn, mr, nr)
+#define PYD_WINO_TRANSFORMS(isa, suffix)
+#define PYD_DOT3X3(isa, suffix)
+#define PYD_CONV_ROWS(isa, fn, mr, nr, cin, stride)                                               \
+    {PYDNET_ISA_##isa, #fn, fn, mr, nr, cin, stride},
+#include "kernels.inc"
+#undef PYD_GEMM_UKERNEL
+#undef PYD_WINO_TRANSFORMS
+#undef PYD_DOT3X3
+#undef PYD_CONV_ROWS
 };
 
 #define UKERNEL_COUNT ((int32_t)(sizeof ukernels / sizeof ukernels[0]))
 #define WINO_COUNT (sizeof wino_transforms / sizeof wino_transforms[0])
 #define DOT3X3_COUNT (sizeof dot3x3s / sizeof dot3x3s[0])
+#define CONV_ROWS_COUNT ((int32_t)(sizeof conv_rows / sizeof conv_rows[0]) - 1)
 
 int32_t pyd_gemm_ukernel_count(void) { return UKERNEL_COUNT; }
 
@@ -200,4 +222,20 @@ const pyd_dot3x3 *pyd_select_dot3x3(int32_t isa) {
         }
     }
     return portable;
+}
+
+const pyd_conv_rows *pyd_conv_rows_at(int32_t index) {
+    return index >= 0 && index < CONV_ROWS_COUNT ? &conv_rows[index + 1] : NULL;
+}
+
+const pyd_conv_rows *pyd_select_conv_rows(const pyd_gemm_ukernel *ukernel, int32_t in_channels,
+                                          int32_t stride) {
+    for (int32_t i = 0; ukernel != NULL && i < CONV_ROWS_COUNT; i++) {
+        const pyd_conv_rows *r = &conv_rows[i + 1];
+        if (r->isa == ukernel->isa && r->nr == ukernel->nr && r->in_channels == in_channels &&
+            r->stride == stride) {
+            return r;
+        }
+    }
+    return NULL;
 }

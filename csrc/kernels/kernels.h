@@ -151,6 +151,23 @@ typedef struct pyd_gemm_ukernel {
     uint32_t mr, nr;
 } pyd_gemm_ukernel;
 
+/* Row kernel contract (conv3x3_rows_*.c): n <= mr consecutive output pixels of one row of a
+ * column stack (conv3x3_im2col.c), pixel p's patch being entries p * stride .. p * stride + 2 of
+ * 3 * cin floats from `stack` on; the stack holds the entries of the pixels up to n rounded up
+ * to a multiple of 4. b: the layer's im2col-packed weights of one block (pyd_conv3x3_pack at
+ * nr); c: n rows of ldc floats, nr channels each, written with bias and activation. */
+typedef void pyd_conv_rows_fn(size_t n, size_t nr, const float *stack, const float *b,
+                              const float *bias, float *c, size_t ldc, int32_t activation,
+                              float alpha);
+
+typedef struct pyd_conv_rows {
+    int32_t isa;            /* a pydnet_isa */
+    const char *name;
+    pyd_conv_rows_fn *fn;
+    uint32_t mr, nr;        /* at most mr pixels a call, packed weights of nr channels a row */
+    int32_t in_channels, stride;
+} pyd_conv_rows;
+
 typedef struct pyd_wino_transforms {
     int32_t isa;            /* a pydnet_isa */
     int32_t m;              /* the output tile: F(m x m, 3 x 3), 2, 4 or 6 */
@@ -180,10 +197,12 @@ typedef struct pyd_dot3x3 {
     pyd_wino_weights_fn pyd_wino2_weights__##suffix, pyd_wino4_weights__##suffix,                 \
         pyd_wino6_weights__##suffix;
 #define PYD_DOT3X3(isa, suffix) pyd_dot3x3_fn pyd_dot3x3__##suffix;
+#define PYD_CONV_ROWS(isa, fn, mr, nr, cin, stride) pyd_conv_rows_fn fn;
 #include "kernels.inc"
 #undef PYD_GEMM_UKERNEL
 #undef PYD_WINO_TRANSFORMS
 #undef PYD_DOT3X3
+#undef PYD_CONV_ROWS
 
 /* The kernel tables of this build, built from kernels.inc (dispatch.c). The loader resolves each
  * layer's kernels through these once; the forward pass calls the pointers.
@@ -198,6 +217,12 @@ const pyd_wino_transforms *pyd_select_winograd(int32_t isa, int32_t m);
 /* The row function of the 3x3 convolution to one channel for the ISA (AVX-512: AVX2's; the
  * portable one if it has none). */
 const pyd_dot3x3 *pyd_select_dot3x3(int32_t isa);
+/* The row kernel for a layer of `in_channels` inputs and `stride` whose GEMM micro-kernel is
+ * `ukernel` (same ISA and nr), NULL if the build has none. pyd_conv_rows_at: the row kernel at
+ * `index` in kernels.inc order, NULL past the end (for tests). */
+const pyd_conv_rows *pyd_select_conv_rows(const pyd_gemm_ukernel *ukernel, int32_t in_channels,
+                                          int32_t stride);
+const pyd_conv_rows *pyd_conv_rows_at(int32_t index);
 /* The best ISA this CPU supports. */
 int32_t pyd_best_isa(void);
 
@@ -243,6 +268,7 @@ typedef struct pyd_conv3x3_job {
     size_t segment_tiles, segments_per_row;
     size_t panel_pixels, head_panels;
     size_t groups;
+    const pyd_conv_rows *rows;  /* set by the init: the stacks' row kernel, NULL: the GEMM's */
 } pyd_conv3x3_job;
 size_t pyd_conv3x3_job_init(pyd_conv3x3_job *job, int threads);
 void pyd_conv3x3_task(void *job, uint32_t thread, size_t task);

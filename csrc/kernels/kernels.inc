@@ -10,6 +10,10 @@
  *                                            pyd_wino{2,4,6}_{input,output,weights}__suffix
  *   PYD_DOT3X3(isa, suffix)                  the row function of the 3x3 convolution to one
  *                                            channel, pyd_dot3x3__suffix
+ *   PYD_CONV_ROWS(isa, fn, mr, nr, cin, s)   a row kernel of the 3x3 convolution on column
+ *                                            stacks: up to mr pixels of nr channels, for cin
+ *                                            input channels and stride s, weights packed for
+ *                                            the ISA's GEMM micro-kernel of the same nr
  * isa is a pydnet_isa value without its prefix. An ISA without transforms uses the portable ones,
  * and AVX-512 the AVX2 row function (every AVX-512 CPU has AVX2; one channel is no wider).
  */
@@ -24,6 +28,10 @@ PYD_DOT3X3(AVX2, avx2)
 PYD_GEMM_UKERNEL(AVX512, pyd_f32_gemm_ukernel_14x32__avx512, 14, 32)
 PYD_GEMM_UKERNEL(AVX512, pyd_f32_gemm_ukernel_28x16__avx512, 28, 16)
 PYD_WINO_TRANSFORMS(AVX512, avx512)
+PYD_CONV_ROWS(AVX512, pyd_f32_conv3x3_rows_c3s2_24x16__avx512, 24, 16, 3, 2)
+PYD_CONV_ROWS(AVX512, pyd_f32_conv3x3_rows_c3s1_24x16__avx512, 24, 16, 3, 1)
+PYD_CONV_ROWS(AVX512, pyd_f32_conv3x3_rows_c16s1_24x16__avx512, 24, 16, 16, 1)
+PYD_CONV_ROWS(AVX512, pyd_f32_conv3x3_rows_c16s2_24x16__avx512, 24, 16, 16, 2)
 #endif
 #if defined(__aarch64__)
 PYD_GEMM_UKERNEL(NEON, pyd_f32_gemm_ukernel_8x8__neon, 8, 8)

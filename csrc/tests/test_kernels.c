@@ -132,6 +132,89 @@ static void test_gemm_ukernels(void) {
     CHECK(pyd_gemm_ukernel_name(count)[0] == '\0');
 }
 
+/* Every row kernel of the build (pyd_conv_rows_at) on every pixel count and on 1, 9 and 16
+ * channels, against naive C in double over the same stack and packed weights; the stack holds
+ * exactly the entries the contract asks for (malloc'd, so that a read past them is a sanitizer
+ * error), the output is NaN-filled and checked for writes outside its n x nr block. And the
+ * selection: a kernel for exactly its ISA, nr, input channels and stride. */
+static void test_conv_rows(void) {
+    uint64_t state = 17;
+    int tested = 0;
+    for (int32_t i = 0; pyd_conv_rows_at(i) != NULL; i++) {
+        const pyd_conv_rows *r = pyd_conv_rows_at(i);
+        const pyd_gemm_ukernel *uk = NULL;
+        for (int32_t u = 0; u < pyd_gemm_ukernel_count(); u++) {
+            const pyd_gemm_ukernel *g = pyd_gemm_ukernel_at(u);
+            uk = g->isa == r->isa && g->nr == r->nr ? g : uk;
+        }
+        CHECK_MSG(uk != NULL && pyd_select_conv_rows(uk, r->in_channels, r->stride) == r,
+                  "%s: not selected for its own ISA, nr, cin and stride", r->name);
+        CHECK(pyd_select_conv_rows(uk, r->in_channels + 1, r->stride) == NULL);
+        CHECK(pyd_select_conv_rows(uk, r->in_channels, 3) == NULL);
+        if (!pyd_isa_supported(r->isa)) {
+            printf("    %s: skipped, this CPU cannot run %s\n", r->name, pydnet_isa_name(r->isa));
+            continue;
+        }
+        const size_t cin = (size_t)r->in_channels, width = 3 * cin, k = 3 * width;
+        const size_t stride = (size_t)r->stride, NR = r->nr, ldc = NR + 3;
+        const size_t nrs[] = {1, 9, NR};
+        float *b = xaligned(k * NR * sizeof(float));
+        float *bias = xaligned(NR * sizeof(float));
+        float *c = xmalloc((r->mr + 1) * ldc * sizeof(float));
+        int ok = 1;
+        for (size_t n = 1; n <= r->mr && ok; n++) {
+            const size_t entries = ((n + 3) / 4 * 4 - 1) * stride + 3;
+            float *stack = xmalloc(entries * width * sizeof(float));
+            for (size_t j = 0; j < sizeof nrs / sizeof nrs[0] && ok; j++) {
+                const size_t nr = nrs[j];
+                for (int32_t act = 0; act < 2 && ok; act++) {
+                    fill_uniform(stack, entries * width, &state);
+                    memset(b, 0, k * NR * sizeof(float));
+                    memset(bias, 0, NR * sizeof(float));
+                    for (size_t p = 0; p < k; p++) {
+                        fill_uniform(b + p * NR, nr, &state);
+                    }
+                    fill_uniform(bias, nr, &state);
+                    fill_nan(c, (r->mr + 1) * ldc);
+                    r->fn(n, nr, stack, b, bias, c, ldc, act, 0.2f);
+                    for (size_t p = 0; p <= r->mr && ok; p++) {
+                        for (size_t co = 0; co < ldc && ok; co++) {
+                            const float got = c[p * ldc + co];
+                            if (p >= n || co >= nr) {
+                                ok = CHECK_MSG(isnan(got), "%s n=%zu nr=%zu: wrote c[%zu][%zu]",
+                                               r->name, n, nr, p, co);
+                                continue;
+                            }
+                            double ref = bias[co], abs_sum = fabs((double)bias[co]);
+                            for (size_t q = 0; q < k; q++) { /* q = kx * width + ky * cin + ci */
+                                const double t = (double)stack[(p * stride) * width + q] *
+                                                 (double)b[q * NR + co];
+                                ref += t;
+                                abs_sum += fabs(t);
+                            }
+                            ref = activate(ref, act, 0.2);
+                            ok = CHECK_MSG(fabs((double)got - ref) <= dot_tolerance(k, abs_sum),
+                                           "%s n=%zu nr=%zu act=%d: c[%zu][%zu] = %.9g, "
+                                           "reference %.9g",
+                                           r->name, n, nr, (int)act, p, co, (double)got, ref);
+                        }
+                    }
+                }
+            }
+            free(stack);
+        }
+        printf("    %s (%ux%u, cin %d, stride %d): every n\n", r->name, (unsigned)r->mr,
+               (unsigned)r->nr, (int)r->in_channels, (int)r->stride);
+        free(b);
+        free(bias);
+        free(c);
+        tested++;
+    }
+    CHECK(pyd_conv_rows_at(-1) == NULL);
+    CHECK(pyd_select_conv_rows(NULL, 3, 2) == NULL);
+    (void)tested;
+}
+
 /* Every micro-kernel of an ISA in the table is one pyd_select_gemm could pick: names say the
  * ISA, mr and nr match the name's tile. */
 static void test_ukernel_table(void) {
@@ -758,6 +841,7 @@ static void test_conv3x3_channel0(void) {
 const test_case kernel_tests[] = {
     {"ukernel_table", test_ukernel_table},
     {"gemm_ukernels", test_gemm_ukernels},
+    {"conv_rows", test_conv_rows},
     {"conv3x3", test_conv3x3},
     {"conv3x3_winograd", test_conv3x3_winograd},
     {"winograd_weights", test_winograd_weights},
