@@ -105,11 +105,13 @@
  * straggler much longer than its own items took (a worker the OS descheduled while it held an
  * item), twice within STRAGGLER_WINDOW_NS, the next jobs of the pool run on the caller alone for
  * a while, after which a job tries the workers again. The while starts at SOLO_MIN_NS and
- * doubles, up to SOLO_MAX_NS, each time the stragglers come back right after it; a second
- * without one starts it over. A straggler costs a whole time slice (milliseconds) at every
- * layer, which made two threads slower than one beside one busy process per core; one thread is
- * never slower than that. Idle, a wait lasts at most about one item; a lone long one (a
- * hypervisor's pause) does not trigger the fallback. */
+ * doubles, up to SOLO_MAX_NS, each time the stragglers come back right after it: one within the
+ * window after it ends starts the next at once (waiting for a second cost another time slice a
+ * try: beside one busy process, 2 threads took 0.91-1.07x the idle 1-thread time in six runs on
+ * a Zen 5, 0.99-1.18x before); a second (CALM_NS) without one starts it over. A straggler costs
+ * a whole time slice (milliseconds) at every layer, which made two threads slower than one
+ * beside one busy process per core; one thread is never slower than that. Idle, a wait lasts at
+ * most about one item; a lone long one (a hypervisor's pause) does not trigger the fallback. */
 #define STRAGGLER_NS 1000000u
 #define STRAGGLER_WINDOW_NS 100000000u
 #define SOLO_MIN_NS 25000000u
@@ -480,7 +482,10 @@ static void straggler(pyd_threadpool *pool, uint64_t now) {
     if (last == 0 || now - last > CALM_NS) {
         length = SOLO_MIN_NS;
     }
-    if (last != 0 && now - last <= STRAGGLER_WINDOW_NS) {
+    /* The second within the window, or the first right after a fallback ended. */
+    const uint64_t until = atomic_load_explicit(&pool->solo_until, memory_order_relaxed);
+    if ((last != 0 && now - last <= STRAGGLER_WINDOW_NS) ||
+        (until != 0 && now >= until && now - until <= STRAGGLER_WINDOW_NS)) {
         atomic_store_explicit(&pool->solo_until, now + length, memory_order_relaxed);
         length = 2 * length < SOLO_MAX_NS ? 2 * length : SOLO_MAX_NS;
     }
