@@ -192,10 +192,6 @@ static size_t stack_entries(size_t tiles, size_t mr, size_t stride) {
     return (tiles * mr - 1) * stride + 3;
 }
 
-/* Entries past those a row kernel may read: its last call rounds up to four pixels (three more
- * at stride 2 or less). */
-#define ROWS_MARGIN 6u
-
 size_t pyd_conv3x3_job_init(pyd_conv3x3_job *job, int threads) {
     const pyd_conv3x3_shape *s = job->shape;
     const size_t width = (size_t)s->out_width, height = (size_t)s->out_height;
@@ -217,13 +213,13 @@ size_t pyd_conv3x3_job_init(pyd_conv3x3_job *job, int threads) {
     if (8 * (row_tiles * mr - width) <= width) {
         /* Column stacks, a task a segment of a row: the longest that fits the scratch, cut into
          * equal segments until there are four tasks a thread where the layer has the rows. */
-        /* A row kernel where there is one (at most 16 output channels: one block), its tiles
-         * rounded up to four pixels: stacks of ROWS_MARGIN entries more. */
-        job->rows = blocks == 1 ? pyd_select_conv_rows(job->ukernel, s->in_channels, s->stride)
-                                : NULL;
-        const size_t margin = job->rows != NULL ? ROWS_MARGIN : 0;
-        const size_t fit =
-            pyd_conv3x3_scratch_floats(s->in_channels, (uint32_t)mr) / (3 * cin) - margin;
+        /* A row kernel where there is one (at most 16 output channels: one block). It reads
+         * the pixels of its last call rounded up to four, which the stack has: it holds whole
+         * micro-kernel tiles of mr pixels, a multiple of four. */
+        job->rows = blocks == 1 && mr % 4 == 0
+                        ? pyd_select_conv_rows(job->ukernel, s->in_channels, s->stride)
+                        : NULL;
+        const size_t fit = pyd_conv3x3_scratch_floats(s->in_channels, (uint32_t)mr) / (3 * cin);
         size_t segment = ((fit - 3) / (size_t)s->stride + 1) / mr;
         segment = segment < 1 ? 1 : segment > row_tiles ? row_tiles : segment;
         size_t per_row = div_up(row_tiles, segment);
@@ -288,9 +284,7 @@ void pyd_conv3x3_task(void *context, uint32_t thread, size_t task) {
         lda = (size_t)s->stride * 3 * cin;
         step = mr * lda;
         stack_columns(s, job->input, (int32_t)oy, (int32_t)ox * s->stride - s->pad_left,
-                      stack_entries(div_up(count, mr), mr, (size_t)s->stride) +
-                          (job->rows != NULL ? ROWS_MARGIN : 0),
-                      scratch);
+                      stack_entries(div_up(count, mr), mr, (size_t)s->stride), scratch);
         if (job->rows != NULL) { /* one block of output channels (job init) */
             const size_t rmr = job->rows->mr;
             for (size_t p = 0; p < count; p += rmr) {
