@@ -10,7 +10,8 @@
  * Each output pixel sums in the order (ky, ci), then kx, in every tile and variant, so that the
  * results do not depend on how rows are cut into tasks (they differ from the GEMM's order by
  * rounding). The entry width (3 cin floats) and the stride are constants of each kernel, so
- * that the stack is read at constant offsets: 24 row pointers of a runtime stride spilled. */
+ * that the stack is read at constant offsets (the GEMM's 28 row pointers, a runtime stride
+ * apart, spilled to the stack). */
 #include <immintrin.h>
 
 #include "kernels.h"
