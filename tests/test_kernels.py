@@ -1218,7 +1218,7 @@ def test_gemm_ukernel(ukernel, mr, nr, k, activation, alpha):
     MR, NR = ukernel.mr, ukernel.nr
     rng = np.random.default_rng(mr * 1000 + nr * 10 + k)
     lda, ldc = k + 3, NR + 5
-    a = rng.uniform(-1, 1, MR * lda).astype(np.float32)  # rows past mr: read, not stored
+    a = rng.uniform(-1, 1, MR * lda).astype(np.float32)  # rows past mr: may be read, not stored
     b = aligned(k * NR, 0.0)
     b.reshape(k, NR)[:, :nr] = rng.standard_normal((k, nr)) / math.sqrt(k)
     bias = aligned(NR, 0.0)

@@ -49,7 +49,7 @@ static int gemm_case(int32_t index, size_t mr, size_t nr, size_t k, int32_t acti
     float *b = xaligned(k * NR * sizeof(float));
     float *bias = xaligned(NR * sizeof(float));
     float *c = xmalloc((MR + 1) * ldc * sizeof(float));
-    fill_nan(a, MR * lda);   /* rows past mr are read but must not reach the output */
+    fill_nan(a, MR * lda);   /* rows past mr may be read but must not reach the output */
     for (size_t i = 0; i < mr; i++) {
         fill_uniform(a + i * lda, k, state);
     }
@@ -139,7 +139,6 @@ static void test_gemm_ukernels(void) {
  * selection: a kernel for exactly its ISA, nr, input channels and stride. */
 static void test_conv_rows(void) {
     uint64_t state = 17;
-    int tested = 0;
     for (int32_t i = 0; pyd_conv_rows_at(i) != NULL; i++) {
         const pyd_conv_rows *r = pyd_conv_rows_at(i);
         const pyd_gemm_ukernel *uk = NULL;
@@ -208,11 +207,9 @@ static void test_conv_rows(void) {
         free(b);
         free(bias);
         free(c);
-        tested++;
     }
     CHECK(pyd_conv_rows_at(-1) == NULL);
     CHECK(pyd_select_conv_rows(NULL, 3, 2) == NULL);
-    (void)tested;
 }
 
 /* Every micro-kernel of an ISA in the table is one pyd_select_gemm could pick: names say the
