@@ -43,6 +43,7 @@ typedef struct run_context {
     const pyd_observer *observer;
     const network_input *input;
     float *disparity;
+    int kept_ready;             /* the kept steps' weights are in the workspace (pyd_step.kept) */
 } run_context;
 
 /* A step's operand: a workspace buffer or the caller's disparity. */
@@ -85,7 +86,8 @@ static pyd_conv3x3_shape conv_shape(const run_context *rc, const pyd_step *st) {
 }
 
 /* The weights a conv step runs on: a Winograd layer's transformed into the workspace (they are
- * the compact 3x3 ones in the model: model.h), an im2col layer's as packed. */
+ * the compact 3x3 ones in the model: model.h), unless an earlier pass of the plan left them there
+ * (a kept step), an im2col layer's as packed. */
 static const float *step_weights(const run_context *rc, const pyd_step *st) {
     const pyd_conv_layer *c = st->conv;
     if (st->dot != NULL) {
@@ -96,6 +98,9 @@ static const float *step_weights(const run_context *rc, const pyd_step *st) {
     }
     const pydnet_model *m = rc->model;
     float *packed = buffer_at(rc, st->weights);
+    if (st->kept && rc->kept_ready) {
+        return packed;
+    }
     pyd_wino_weights_job job = {.transforms = c->winograd, .in_channels = c->in_channels,
                                 .out_channels = c->out_channels, .nr = c->ukernel->nr,
                                 .raw = c->packed, .packed = packed,
@@ -429,9 +434,20 @@ pydnet_status pyd_run(const pydnet_model *model, pydnet_workspace *workspace,
     pyd_plan *p = workspace->plan != NULL ? workspace->plan : &local;
     if (p == &local || !workspace->plan_valid ||
         memcmp(&workspace->plan_key, &key, sizeof key) != 0) {
-        pyd_make_plan(model, height, width, level, out_height, out_width, resize, key.fuse, p);
+        /* A workspace object keeps the transformed weights of as many Winograd layers as fit in
+         * the bytes that level 1 needs at this size beyond this level's own (the memory of the
+         * deepest pass, which it may hold anyway): at level 3 and 256x512 a tenth of a pass on
+         * one thread went to transforming them again. The caller's buffer holds no state. */
+        uint64_t budget = 0;
+        if (p != &local && level > 1) {
+            pyd_make_plan(model, height, width, 1, out_height, out_width, resize, key.fuse, 0, p);
+            budget = p->total;
+        }
+        pyd_make_plan(model, height, width, level, out_height, out_width, resize, key.fuse,
+                      budget, p);
         workspace->plan_key = key;
         workspace->plan_valid = p != &local;
+        workspace->kept_ready = 0;
     }
     if (p->total > SIZE_MAX) {
         return pyd_set_error(error, PYDNET_ERROR_OUT_OF_MEMORY,
@@ -448,6 +464,7 @@ pydnet_status pyd_run(const pydnet_model *model, pydnet_workspace *workspace,
         pyd_aligned_free(workspace->buffer);
         workspace->buffer = grown;
         workspace->capacity = (size_t)p->total;
+        workspace->kept_ready = 0;
     }
     network_input input = {frame->data, input_format(frame->format), frame_row_elements(frame),
                            NULL, NULL};
@@ -455,8 +472,10 @@ pydnet_status pyd_run(const pydnet_model *model, pydnet_workspace *workspace,
         float *resized = (float *)(void *)((uint8_t *)workspace->buffer + (size_t)p->input);
         input = (network_input){resized, PYD_INPUT_F32, 0, frame, resized};
     }
-    const run_context rc = {model, workspace->buffer, p, obs, &input, disparity};
+    const run_context rc = {model, workspace->buffer, p, obs, &input, disparity,
+                            workspace->kept_ready};
     forward(&rc, height, width);
+    workspace->kept_ready = workspace->plan_valid;
     return pyd_set_ok(error);
 }
 

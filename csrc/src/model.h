@@ -75,6 +75,9 @@ struct pydnet_workspace {
     struct pyd_plan *plan;
     pyd_plan_key plan_key;
     int plan_valid, uncached;
+    /* The plan's kept Winograd weights (pyd_step.kept) are in the buffer, transformed by an
+     * earlier pass of it: cleared when the plan or the buffer changes. */
+    int kept_ready;
 };
 
 #endif /* PYD_MODEL_H */

@@ -341,9 +341,46 @@ static void add_group(pyd_plan *p, layout *l, int32_t first, int32_t count, int3
     l->regions[buffers].size = at;
 }
 
+/* Marks the Winograd steps whose transformed weights stay in the workspace between passes, the
+ * largest first, each if the layout with it still takes at most `budget` bytes: a kept step's
+ * weights region lives through the whole pass, so no other buffer shares its bytes. Leaves l
+ * laid out and returns its bytes. */
+static uint64_t keep_weights(pyd_plan *p, layout *l, uint64_t budget, uint64_t total) {
+    int32_t order[PYD_MAX_STEPS], n = 0;
+    for (int32_t i = 0; i < p->step_count; i++) {
+        if (p->steps[i].weights == 0 || p->steps[i].ws) {
+            continue;
+        }
+        const uint64_t size = region_of(l, p->steps[i].weights)->size;
+        int32_t k = n++;
+        for (; k > 0 && region_of(l, p->steps[order[k - 1]].weights)->size < size; k--) {
+            order[k] = order[k - 1];
+        }
+        order[k] = i;
+    }
+    for (int32_t k = 0; k < n && total < budget; k++) {
+        region *r = region_of(l, p->steps[order[k]].weights);
+        if (total + r->size > budget) {
+            continue; /* a region that lives throughout seldom fits in a gap: not tried */
+        }
+        const int32_t first = r->first, last = r->last;
+        r->first = 0;
+        r->last = p->step_count - 1;
+        const uint64_t with = lay_out(l, p->step_count);
+        if (with <= budget) {
+            p->steps[order[k]].kept = 1;
+            total = with;
+        } else {
+            r->first = first;
+            r->last = last;
+        }
+    }
+    return lay_out(l, p->step_count); /* the offsets of the regions as they stand */
+}
+
 void pyd_make_plan(const pydnet_model *m, int32_t height, int32_t width, int32_t level,
                    int32_t out_height, int32_t out_width, int resize_input, int fuse,
-                   pyd_plan *p) {
+                   uint64_t keep_budget, pyd_plan *p) {
     const pydnet_info *d = &m->info;
     const int32_t levels = d->num_levels;
     /* concat[i]: the features of level i and, beside them, the upsampled decoder output of level
@@ -546,6 +583,9 @@ void pyd_make_plan(const pydnet_model *m, int32_t height, int32_t width, int32_t
     }
     use(&l, ref(scratch_region, 0), 0, p->step_count - 1);
     p->total = lay_out(&l, p->step_count);
+    if (keep_budget > p->total) {
+        p->total = keep_weights(p, &l, keep_budget, p->total);
+    }
     for (int32_t i = 0; i < p->step_count; i++) {
         p->steps[i].in = resolve(&l, p->steps[i].in);
         p->steps[i].out = resolve(&l, p->steps[i].out);
@@ -610,9 +650,9 @@ size_t pydnet_workspace_size(const pydnet_model *model, int32_t level, int32_t n
      * the first layer has read it, so the layouts may differ either way); the output size does
      * not change it. */
     pyd_plan p;
-    pyd_make_plan(model, net_height, net_width, level, 0, 0, 0, 1, &p);
+    pyd_make_plan(model, net_height, net_width, level, 0, 0, 0, 1, 0, &p);
     const uint64_t in_place = p.total;
-    pyd_make_plan(model, net_height, net_width, level, 0, 0, 1, 1, &p);
+    pyd_make_plan(model, net_height, net_width, level, 0, 0, 1, 1, 0, &p);
     const uint64_t total = max_size(p.total, in_place);
     if (total > SIZE_MAX - PYD_ALIGNMENT) {
         return 0;

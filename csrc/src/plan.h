@@ -41,6 +41,9 @@ typedef struct pyd_step {
                                            input) */
     int32_t ws;                         /* a Winograd step by the weights-stationary schedule
                                            (pyd_wino_ws_job) */
+    int32_t kept;                       /* a Winograd step whose transformed weights a workspace
+                                           object keeps from one pass to the next (their region
+                                           lives through the whole pass) */
     int32_t activation;                 /* a pyd_activation */
     int64_t macs;                       /* multiply-accumulates */
     int32_t group;                      /* its pyd_band_group in the plan, or -1 */
@@ -78,10 +81,12 @@ typedef struct pyd_plan {
 /* The plan of a pass at `level` on a network input of height x width (valid: pyd_check_level,
  * pyd_network_size), ending in an out_height x out_width disparity; resize_input: the frame is
  * resized into the workspace first; fuse: the large decoders run as band-fused groups (else every
- * layer's output is a whole map, as a layer hook sees them). */
+ * layer's output is a whole map, as a layer hook sees them). keep_budget: 0, or the bytes the
+ * layout may reach by keeping Winograd steps' transformed weights (pyd_step.kept), the largest
+ * first, while it stays within them. */
 void pyd_make_plan(const pydnet_model *model, int32_t height, int32_t width, int32_t level,
                    int32_t out_height, int32_t out_width, int resize_input, int fuse,
-                   pyd_plan *plan);
+                   uint64_t keep_budget, pyd_plan *plan);
 
 /* The band schedule of a group's members `steps[0 .. count)`, shared by the plan (which sizes the
  * band buffers by it) and the forward pass: given first[j], the row at the start of member j's

@@ -100,7 +100,7 @@ pydnet_status pydnet_profile(const pydnet_model *model, pydnet_workspace *worksp
     }
     /* A row for the pass outside its layers, then a row per step of the pass's plan. */
     pyd_plan plan;
-    pyd_make_plan(model, height, width, level, height, width, 0, 1, &plan);
+    pyd_make_plan(model, height, width, level, height, width, 0, 1, 0, &plan);
     const int32_t count = FIRST_LAYER_ROW + plan.step_count;
     const size_t out_floats = (size_t)height * (size_t)width;
     float *out = malloc(out_floats * sizeof(float));

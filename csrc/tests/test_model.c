@@ -11,6 +11,7 @@
 #include <pthread.h>
 
 #include "../common/crc32.h"
+#include "../src/plan.h"
 #include "check.h"
 #include "kernels.h"
 #include "suites.h"
@@ -836,6 +837,77 @@ static void test_workspace_reuse(void) {
     pydnet_free(model);
 }
 
+/* A workspace object keeps the transformed weights of some Winograd layers between passes of one
+ * plan (plan.c, keep_weights), within the bytes of the level-1 pass at that size. White-box: a
+ * kept layer's compact weights are scribbled over after a pass; the next pass of the plan must
+ * give the same result (it read the kept ones, not the model's), while a stateless pass
+ * (pydnet_infer_frame_in_buffer) and a pass after a change of plan must not (they transform the
+ * model's again). */
+static void test_kept_weights(void) {
+    pydnet_model *model = load_arch("pydnet", 12, GEN_LAYOUT_CANONICAL, PYDNET_ISA_AUTO, 2);
+    if (model == NULL) {
+        return;
+    }
+    const int32_t h = 256, w = 512, level = 3;
+    const size_t n = (size_t)h * w;
+    uint8_t *rgb = xmalloc(n * 3);
+    gen_image_u8(h, w, 33, rgb);
+    const pydnet_frame frame = {rgb, h, w, 0, PYDNET_FORMAT_RGB_U8};
+    float *first = xmalloc(n * sizeof(float)), *again = xmalloc(n * sizeof(float));
+    pydnet_workspace *ws = NULL;
+    pydnet_error error;
+    CHECK_OK(pydnet_workspace_create(model, &ws, &error), &error);
+    CHECK_OK(pydnet_infer_frame(model, ws, &frame, h, w, level, first, h, w, &error), &error);
+    pyd_conv_layer *kept = NULL;
+    int count = 0;
+    for (int32_t i = 0; ws != NULL && ws->plan != NULL && i < ws->plan->step_count; i++) {
+        if (ws->plan->steps[i].kept) {
+            kept = (pyd_conv_layer *)(uintptr_t)ws->plan->steps[i].conv;
+            count++;
+        }
+    }
+    CHECK_MSG(count >= 2, "level %d at %dx%d keeps the weights of %d layers", (int)level, (int)h,
+              (int)w, count);
+    if (ws != NULL) {
+        CHECK_MSG(ws->capacity <= pydnet_workspace_size(model, 1, h, w),
+                  "the workspace holds %zu bytes, level 1 needs %zu", ws->capacity,
+                  pydnet_workspace_size(model, 1, h, w));
+    }
+    if (kept != NULL) {
+        const size_t floats = pyd_wino_raw_floats(kept->in_channels, kept->out_channels,
+                                                  kept->ukernel->nr);
+        float *saved = xmalloc(floats * sizeof(float));
+        memcpy(saved, kept->packed, floats * sizeof(float));
+        for (size_t i = 0; i < floats; i++) {
+            kept->packed[i] *= -3.0f;
+        }
+        CHECK_OK(pydnet_infer_frame(model, ws, &frame, h, w, level, again, h, w, &error), &error);
+        CHECK_MSG(memcmp(first, again, n * sizeof(float)) == 0,
+                  "the second pass of a plan did not run on the weights it kept");
+        float *stateless = infer_in_buffer(model, &frame, h, w, level, h, w, 0, 0);
+        CHECK_MSG(memcmp(first, stateless, n * sizeof(float)) != 0,
+                  "scribbled weights did not change a stateless pass");
+        /* Another plan (level 1), then this one again: transformed anew, from the scribbled
+         * weights, so the stateless result. */
+        CHECK_OK(pydnet_infer_frame(model, ws, &frame, h, w, 1, again, h, w, &error), &error);
+        CHECK_OK(pydnet_infer_frame(model, ws, &frame, h, w, level, again, h, w, &error), &error);
+        CHECK_MSG(memcmp(stateless, again, n * sizeof(float)) == 0,
+                  "a new plan ran on weights kept by the one before");
+        memcpy(kept->packed, saved, floats * sizeof(float));
+        CHECK_OK(pydnet_infer_frame(model, ws, &frame, h, w, 2, again, h, w, &error), &error);
+        CHECK_OK(pydnet_infer_frame(model, ws, &frame, h, w, level, again, h, w, &error), &error);
+        CHECK_MSG(memcmp(first, again, n * sizeof(float)) == 0,
+                  "restored weights: another result than the first pass's");
+        free(stateless);
+        free(saved);
+    }
+    pydnet_workspace_free(ws);
+    free(first);
+    free(again);
+    free(rgb);
+    pydnet_free(model);
+}
+
 static void test_weights_size(void) {
     CHECK(pydnet_weights_size(NULL) == 0);
     pydnet_model *im2col = load_arch_conv("pydnet", 4, GEN_LAYOUT_CANONICAL, PYDNET_ISA_AUTO, 1,
@@ -861,6 +933,7 @@ const test_case model_tests[] = {
     {"isas_match_scalar", test_isas_match_scalar},
     {"threads_and_layouts_agree", test_threads_and_layouts_agree},
     {"workspace_reuse", test_workspace_reuse},
+    {"kept_weights", test_kept_weights},
     {"concurrent_inference", test_concurrent_inference},
     {"frame_formats", test_frame_formats},
     {"frame_resized", test_frame_resized},
