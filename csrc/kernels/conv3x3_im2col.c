@@ -111,6 +111,28 @@ static void copy_runs(float *dst, size_t dst_step, const float *src, size_t src_
 #undef PYD_COPY_RUNS
 }
 
+/* Zeros `count` runs of n floats, dst_step apart: as copy_runs, a constant n per case, so that
+ * each run is a few stores (a memset call a run took a seventh of conv1a's time, cin = 3). */
+static void zero_runs(float *dst, size_t dst_step, size_t count, size_t n) {
+#define PYD_ZERO_RUNS(N)                                                                          \
+    for (size_t i = 0; i < count; i++) {                                                          \
+        memset(dst + i * dst_step, 0, (N) * sizeof(float));                                       \
+    }                                                                                             \
+    break;
+    switch (n) {
+    case 3: PYD_ZERO_RUNS(3)
+    case 16: PYD_ZERO_RUNS(16)
+    case 24: PYD_ZERO_RUNS(24)
+    case 32: PYD_ZERO_RUNS(32)
+    default:
+        for (size_t i = 0; i < count; i++) {
+            memset(dst + i * dst_step, 0, n * sizeof(float));
+        }
+        break;
+    }
+#undef PYD_ZERO_RUNS
+}
+
 /* The column stack of output row oy: `entries` entries from input column ix_lo on, each the taps
  * of rows oy * stride - pad_top + 0..2 (3 * cin floats). Bounds are checked once a row, not a
  * tap: the first layer's 8-bit taps took nearly half its time gathered one by one. */
@@ -127,11 +149,9 @@ static void stack_columns(const pyd_conv3x3_shape *s, const void *input, int32_t
         float *slot = stack + (size_t)ky * cin;
         const int inside = iy >= 0 && iy < s->in_height && lo < hi;
         /* Zeros before and after the input's columns, or all along a row outside it. */
-        for (size_t e = 0; e < (inside ? lo : entries); e++) {
-            memset(slot + e * width, 0, cin * sizeof(float));
-        }
-        for (size_t e = inside ? hi : entries; e < entries; e++) {
-            memset(slot + e * width, 0, cin * sizeof(float));
+        zero_runs(slot, width, inside ? lo : entries, cin);
+        if (inside) {
+            zero_runs(slot + hi * width, width, entries - hi, cin);
         }
         if (!inside) {
             continue;
