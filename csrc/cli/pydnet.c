@@ -614,9 +614,10 @@ int main(int argc, char **argv) {
     if (o.stats) {
         struct rusage usage;
         getrusage(RUSAGE_SELF, &usage);
-        printf("pydnet: peak resident memory %.1f MB (%ld KiB); workspace %.1f MB; packed weights "
-               "%.1f MB (%lld parameters, %.1f MB of float32)\n",
+        printf("pydnet: peak resident memory %.1f MB (%ld KiB); workspace %.1f MB (%.1f MB in a "
+               "caller's buffer); packed weights %.1f MB (%lld parameters, %.1f MB of float32)\n",
                (double)usage.ru_maxrss * 1024.0 / 1e6, (long)usage.ru_maxrss,
+               (double)pydnet_workspace_bytes(workspace) / 1e6,
                (double)pydnet_workspace_size(model, o.level, o.net_height, o.net_width) / 1e6,
                (double)pydnet_weights_size(model) / 1e6, (long long)info.parameter_count,
                (double)info.parameter_count * 4.0 / 1e6);

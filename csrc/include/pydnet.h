@@ -246,8 +246,9 @@ PYDNET_API pydnet_status pydnet_measure_plan(const void *data, size_t size,
                                              size_t plan_size, pydnet_error *error);
 
 /* Bytes of weights the model holds: every layer's weights packed for its micro-kernel (Winograd
- * layers keep theirs untransformed: each inference transforms a layer's into its workspace as
- * it reaches it); the file's own copy is not kept. 0 for NULL. */
+ * layers keep theirs untransformed: an inference transforms a layer's into its workspace as it
+ * reaches it, unless a workspace object kept them from its last pass); the file's own copy is not
+ * kept. 0 for NULL. */
 PYDNET_API size_t pydnet_weights_size(const pydnet_model *model);
 
 /* A static name for a pydnet_isa: "auto", "scalar", "avx2", "avx512", "neon". */
@@ -262,13 +263,20 @@ PYDNET_API const char *pydnet_version(void);
 PYDNET_API const char *pydnet_conv_name(int32_t conv);
 
 /* Creates a workspace for inference on `model`: the scratch memory of one inference at a time.
- * It grows to the largest input size used and is then reused without allocating. The model must
- * outlive it. */
+ * It grows to the largest input size used and is then reused without allocating. Between passes
+ * of one level and size it keeps the transformed weights of as many Winograd layers as fit in
+ * the bytes that level 1 needs at that size beyond the pass's own, so that it holds no more than
+ * a level-1 pass there would (pydnet_workspace_size(model, 1, ...); a layer hook's unfused
+ * passes keep nothing and need more); the first pass after a change of level, size, output
+ * size or frame size transforms them again. The model must outlive it. */
 PYDNET_API pydnet_status pydnet_workspace_create(const pydnet_model *model,
                                                  pydnet_workspace **workspace, pydnet_error *error);
 
 /* Frees a workspace; NULL is allowed. */
 PYDNET_API void pydnet_workspace_free(pydnet_workspace *workspace);
+
+/* Bytes of inference memory the workspace holds now (0 before its first pass, and for NULL). */
+PYDNET_API size_t pydnet_workspace_bytes(const pydnet_workspace *workspace);
 
 /* Runs PyD-Net at `level` (1 = half resolution .. num_levels) on an RGB image.
  *  image:     height x width x 3 floats, interleaved RGB in [0, 1]; height and width are positive
@@ -316,7 +324,8 @@ PYDNET_API size_t pydnet_workspace_size(const pydnet_model *model, int32_t level
 /* pydnet_infer_frame entirely in caller memory: `buffer` (any alignment, at least
  * pydnet_workspace_size bytes) holds every intermediate; the call allocates nothing (but for the
  * first multi-threaded call in a forked child, which makes the model's threads there). The buffer
- * is not kept; one buffer serves one call at a time. */
+ * is not kept, nor anything in it (every call transforms the Winograd weights anew); one buffer
+ * serves one call at a time. */
 PYDNET_API pydnet_status pydnet_infer_frame_in_buffer(const pydnet_model *model, void *buffer,
                                                       size_t buffer_size,
                                                       const pydnet_frame *frame,

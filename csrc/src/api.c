@@ -332,6 +332,10 @@ pydnet_status pydnet_workspace_create(const pydnet_model *model, pydnet_workspac
     return pyd_set_ok(error);
 }
 
+size_t pydnet_workspace_bytes(const pydnet_workspace *workspace) {
+    return workspace != NULL ? workspace->capacity : 0;
+}
+
 void pydnet_workspace_free(pydnet_workspace *workspace) {
     if (workspace != NULL) {
         pyd_aligned_free(workspace->buffer);

@@ -439,8 +439,8 @@ pydnet_status pyd_run(const pydnet_model *model, pydnet_workspace *workspace,
          * deepest pass, which it may hold anyway): at level 3 and 256x512 a tenth of a pass on
          * one thread went to transforming them again. The caller's buffer holds no state. */
         uint64_t budget = 0;
-        if (p != &local && level > 1) {
-            pyd_make_plan(model, height, width, 1, out_height, out_width, resize, key.fuse, 0, p);
+        if (p != &local && level > 1 && key.fuse) { /* a hook's unfused pass: more already */
+            pyd_make_plan(model, height, width, 1, out_height, out_width, resize, 1, 0, p);
             budget = p->total;
         }
         pyd_make_plan(model, height, width, level, out_height, out_width, resize, key.fuse,

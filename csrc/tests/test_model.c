@@ -837,6 +837,18 @@ static void test_workspace_reuse(void) {
     pydnet_free(model);
 }
 
+/* The steps of the workspace's plan that keep their weights (and *last, the last one's layer). */
+static int kept_steps(const pydnet_workspace *ws, pyd_conv_layer **last) {
+    int count = 0;
+    for (int32_t i = 0; ws != NULL && ws->plan != NULL && i < ws->plan->step_count; i++) {
+        if (ws->plan->steps[i].kept) {
+            *last = (pyd_conv_layer *)(uintptr_t)ws->plan->steps[i].conv;
+            count++;
+        }
+    }
+    return count;
+}
+
 /* A workspace object keeps the transformed weights of some Winograd layers between passes of one
  * plan (plan.c, keep_weights), within the bytes of the level-1 pass at that size. White-box: a
  * kept layer's compact weights are scribbled over after a pass; the next pass of the plan must
@@ -859,20 +871,12 @@ static void test_kept_weights(void) {
     CHECK_OK(pydnet_workspace_create(model, &ws, &error), &error);
     CHECK_OK(pydnet_infer_frame(model, ws, &frame, h, w, level, first, h, w, &error), &error);
     pyd_conv_layer *kept = NULL;
-    int count = 0;
-    for (int32_t i = 0; ws != NULL && ws->plan != NULL && i < ws->plan->step_count; i++) {
-        if (ws->plan->steps[i].kept) {
-            kept = (pyd_conv_layer *)(uintptr_t)ws->plan->steps[i].conv;
-            count++;
-        }
-    }
+    const int count = kept_steps(ws, &kept);
     CHECK_MSG(count >= 2, "level %d at %dx%d keeps the weights of %d layers", (int)level, (int)h,
               (int)w, count);
-    if (ws != NULL) {
-        CHECK_MSG(ws->capacity <= pydnet_workspace_size(model, 1, h, w),
-                  "the workspace holds %zu bytes, level 1 needs %zu", ws->capacity,
-                  pydnet_workspace_size(model, 1, h, w));
-    }
+    CHECK_MSG(pydnet_workspace_bytes(ws) <= pydnet_workspace_size(model, 1, h, w),
+              "the workspace holds %zu bytes, level 1 needs %zu", pydnet_workspace_bytes(ws),
+              pydnet_workspace_size(model, 1, h, w));
     if (kept != NULL) {
         const size_t floats = pyd_wino_raw_floats(kept->in_channels, kept->out_channels,
                                                   kept->ukernel->nr);
@@ -908,6 +912,85 @@ static void test_kept_weights(void) {
     pydnet_free(model);
 }
 
+/* Kept weights on the other paths of a pass, each two passes of one plan on one workspace
+ * against the stateless pass: band-fused groups (a plan of thin bands), a resized frame; a layer
+ * hook's unfused pass keeps none, and no workspace grows past level 1's (fused) size. */
+static void test_kept_weights_paths(void) {
+    gen_arch a;
+    size_t size = 0;
+    uint8_t *file = gen_arch_by_name("pydnet", &a) == 0
+                        ? gen_weights(&a, 13, GEN_LAYOUT_CANONICAL, &size)
+                        : NULL;
+    if (!CHECK(file != NULL)) {
+        return;
+    }
+    pydnet_options options;
+    pydnet_options_init(&options);
+    options.threads = 2;
+    options.plan = "pyramid.conv2=rows4,L4.estimator=rows4,L3.estimator=rows4";
+    pydnet_model *model = NULL;
+    pydnet_error error;
+    CHECK_OK(pydnet_load_from_memory(file, size, &options, &model, &error), &error);
+    free(file);
+    if (model == NULL) {
+        return;
+    }
+    CHECK(pydnet_workspace_bytes(NULL) == 0);
+    const int32_t nh = 192, nw = 320, level = 3;
+    const int32_t frames[][2] = {{nh, nw}, {150, 260}}; /* in place, resized */
+    for (int f = 0; f < 2; f++) {
+        const int32_t h = frames[f][0], w = frames[f][1];
+        const size_t n = (size_t)h * w;
+        uint8_t *rgb = xmalloc(n * 3);
+        gen_image_u8(h, w, 40 + f, rgb);
+        const pydnet_frame frame = {rgb, h, w, 0, PYDNET_FORMAT_RGB_U8};
+        float *want = infer_in_buffer(model, &frame, nh, nw, level, h, w, 0, 0);
+        float *got = xmalloc(n * sizeof(float));
+        pydnet_workspace *ws = NULL;
+        CHECK_OK(pydnet_workspace_create(model, &ws, &error), &error);
+        CHECK(pydnet_workspace_bytes(ws) == 0);
+        int grouped = 0;
+        for (int pass = 0; pass < 2 && ws != NULL; pass++) {
+            CHECK_OK(pydnet_infer_frame(model, ws, &frame, nh, nw, level, got, h, w, &error),
+                     &error);
+            CHECK_MSG(memcmp(got, want, n * sizeof(float)) == 0,
+                      "frame %dx%d, pass %d: another result than the stateless pass", (int)h,
+                      (int)w, pass);
+        }
+        for (int32_t i = 0; ws != NULL && ws->plan != NULL && i < ws->plan->step_count; i++) {
+            grouped += ws->plan->steps[i].kept && ws->plan->steps[i].group >= 0;
+        }
+        CHECK_MSG(grouped >= 1, "frame %dx%d: no kept layer in a band-fused group", (int)h,
+                  (int)w);
+        CHECK_MSG(pydnet_workspace_bytes(ws) <= pydnet_workspace_size(model, 1, nh, nw),
+                  "frame %dx%d: the workspace holds %zu bytes, level 1 needs %zu", (int)h,
+                  (int)w, pydnet_workspace_bytes(ws), pydnet_workspace_size(model, 1, nh, nw));
+        pydnet_workspace_free(ws);
+        free(want);
+        free(got);
+        free(rgb);
+    }
+    /* A hook's pass, on a fresh workspace: nothing kept. */
+    const size_t n = (size_t)nh * nw;
+    uint8_t *rgb = xmalloc(n * 3);
+    gen_image_u8(nh, nw, 44, rgb);
+    float *image = to_float(rgb, n * 3), *out = xmalloc(n * sizeof(float));
+    pydnet_workspace *ws = NULL;
+    int views = 0;
+    CHECK_OK(pydnet_workspace_create(model, &ws, &error), &error);
+    CHECK_OK(pydnet_infer_with_hook(model, ws, image, nh, nw, level, out, nh, nw, count_view,
+                                    &views, &error),
+             &error);
+    pyd_conv_layer *last = NULL;
+    CHECK_MSG(views > 0 && kept_steps(ws, &last) == 0, "a hook's pass kept %d layers' weights",
+              kept_steps(ws, &last));
+    pydnet_workspace_free(ws);
+    free(image);
+    free(out);
+    free(rgb);
+    pydnet_free(model);
+}
+
 static void test_weights_size(void) {
     CHECK(pydnet_weights_size(NULL) == 0);
     pydnet_model *im2col = load_arch_conv("pydnet", 4, GEN_LAYOUT_CANONICAL, PYDNET_ISA_AUTO, 1,
@@ -934,6 +1017,7 @@ const test_case model_tests[] = {
     {"threads_and_layouts_agree", test_threads_and_layouts_agree},
     {"workspace_reuse", test_workspace_reuse},
     {"kept_weights", test_kept_weights},
+    {"kept_weights_paths", test_kept_weights_paths},
     {"concurrent_inference", test_concurrent_inference},
     {"frame_formats", test_frame_formats},
     {"frame_resized", test_frame_resized},
