@@ -60,7 +60,12 @@ ARCHS = {
         _SMALL, padding="tf_same", resize="tf_legacy", output_scale=1.0, head="relu"
     ),
     "small_conv": dataclasses.replace(
-        _SMALL, padding="tf_same", resize="tf_legacy", output_scale=0.5, head="conv", output_levels=3
+        _SMALL,
+        padding="tf_same",
+        resize="tf_legacy",
+        output_scale=0.5,
+        head="conv",
+        output_levels=3,
     ),
 }
 
