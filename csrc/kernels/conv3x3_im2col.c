@@ -88,8 +88,15 @@ static inline void gather_tap(const pyd_conv3x3_shape *s, const void *input, siz
     }
 }
 
-/* Copies `count` runs of n floats, src_step and dst_step floats apart: a loop of fixed-size
- * copies for the channel counts of PyD-Net's layers, the size chosen once, not a run. */
+/* The channel counts of PyD-Net's layers, for which copy_runs and zero_runs loop over runs of a
+ * constant size (a few moves each), chosen once, not a run: RUN(N) is each case's body. */
+#define PYD_RUN_SIZES(RUN)                                                                        \
+    case 3: RUN(3)                                                                                \
+    case 16: RUN(16)                                                                              \
+    case 24: RUN(24)                                                                              \
+    case 32: RUN(32)
+
+/* Copies `count` runs of n floats, src_step and dst_step floats apart. */
 static void copy_runs(float *dst, size_t dst_step, const float *src, size_t src_step,
                       size_t count, size_t n) {
 #define PYD_COPY_RUNS(N)                                                                          \
@@ -98,10 +105,7 @@ static void copy_runs(float *dst, size_t dst_step, const float *src, size_t src_
     }                                                                                             \
     break;
     switch (n) {
-    case 3: PYD_COPY_RUNS(3)
-    case 16: PYD_COPY_RUNS(16)
-    case 24: PYD_COPY_RUNS(24)
-    case 32: PYD_COPY_RUNS(32)
+    PYD_RUN_SIZES(PYD_COPY_RUNS)
     default:
         for (size_t i = 0; i < count; i++) {
             pyd_copy_floats(dst + i * dst_step, src + i * src_step, n);
@@ -111,8 +115,8 @@ static void copy_runs(float *dst, size_t dst_step, const float *src, size_t src_
 #undef PYD_COPY_RUNS
 }
 
-/* Zeros `count` runs of n floats, dst_step apart: as copy_runs, a constant n per case, so that
- * each run is a few stores (a memset call a run took a seventh of conv1a's time, cin = 3). */
+/* Zeros `count` runs of n floats, dst_step apart (a memset call a run took a seventh of conv1a's
+ * time, cin = 3). */
 static void zero_runs(float *dst, size_t dst_step, size_t count, size_t n) {
 #define PYD_ZERO_RUNS(N)                                                                          \
     for (size_t i = 0; i < count; i++) {                                                          \
@@ -120,10 +124,7 @@ static void zero_runs(float *dst, size_t dst_step, size_t count, size_t n) {
     }                                                                                             \
     break;
     switch (n) {
-    case 3: PYD_ZERO_RUNS(3)
-    case 16: PYD_ZERO_RUNS(16)
-    case 24: PYD_ZERO_RUNS(24)
-    case 32: PYD_ZERO_RUNS(32)
+    PYD_RUN_SIZES(PYD_ZERO_RUNS)
     default:
         for (size_t i = 0; i < count; i++) {
             memset(dst + i * dst_step, 0, n * sizeof(float));
@@ -150,12 +151,10 @@ static void stack_columns(const pyd_conv3x3_shape *s, const void *input, int32_t
         const int inside = iy >= 0 && iy < s->in_height && lo < hi;
         /* Zeros before and after the input's columns, or all along a row outside it. */
         zero_runs(slot, width, inside ? lo : entries, cin);
-        if (inside) {
-            zero_runs(slot + hi * width, width, entries - hi, cin);
-        }
         if (!inside) {
             continue;
         }
+        zero_runs(slot + hi * width, width, entries - hi, cin);
         if (s->in_format != PYD_INPUT_F32) {
             const uint8_t *src = (const uint8_t *)input + (size_t)iy * row_stride;
             const int bgr = s->in_format == PYD_INPUT_BGR_U8;

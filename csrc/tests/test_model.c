@@ -17,10 +17,10 @@
 #include "suites.h"
 #include "weights_gen.h"
 
-/* Loads `arch` generated with `seed` and `layout` with a pydnet_conv; NULL (after a failed
- * check) on error. */
-static pydnet_model *load_arch_conv(const char *arch, uint64_t seed, int layout, int32_t isa,
-                                    int32_t threads, int32_t conv) {
+/* Loads `arch` generated with `seed` and `layout` with `options`; NULL (after a failed check) on
+ * error. */
+static pydnet_model *load_arch_options(const char *arch, uint64_t seed, int layout,
+                                       const pydnet_options *options) {
     gen_arch a;
     if (!CHECK_MSG(gen_arch_by_name(arch, &a) == 0, "unknown arch %s", arch)) {
         return NULL;
@@ -30,16 +30,23 @@ static pydnet_model *load_arch_conv(const char *arch, uint64_t seed, int layout,
     if (!CHECK(file != NULL)) {
         return NULL;
     }
+    pydnet_model *model = NULL;
+    pydnet_error error;
+    CHECK_OK(pydnet_load_from_memory(file, size, options, &model, &error), &error);
+    free(file);
+    return model;
+}
+
+/* Loads `arch` generated with `seed` and `layout` with a pydnet_conv. */
+static pydnet_model *load_arch_conv(const char *arch, uint64_t seed, int layout, int32_t isa,
+                                    int32_t threads, int32_t conv) {
     pydnet_options options;
     pydnet_options_init(&options);
     options.isa = isa;
     options.threads = threads;
     options.conv = conv;
-    pydnet_model *model = NULL;
-    pydnet_error error;
-    CHECK_OK(pydnet_load_from_memory(file, size, &options, &model, &error), &error);
+    pydnet_model *model = load_arch_options(arch, seed, layout, &options);
     CHECK(model == NULL || pydnet_get_conv(model) == conv);
-    free(file);
     return model;
 }
 
@@ -916,25 +923,15 @@ static void test_kept_weights(void) {
  * against the stateless pass: band-fused groups (a plan of thin bands), a resized frame; a layer
  * hook's unfused pass keeps none, and no workspace grows past level 1's (fused) size. */
 static void test_kept_weights_paths(void) {
-    gen_arch a;
-    size_t size = 0;
-    uint8_t *file = gen_arch_by_name("pydnet", &a) == 0
-                        ? gen_weights(&a, 13, GEN_LAYOUT_CANONICAL, &size)
-                        : NULL;
-    if (!CHECK(file != NULL)) {
-        return;
-    }
     pydnet_options options;
     pydnet_options_init(&options);
     options.threads = 2;
     options.plan = "pyramid.conv2=rows4,L4.estimator=rows4,L3.estimator=rows4";
-    pydnet_model *model = NULL;
-    pydnet_error error;
-    CHECK_OK(pydnet_load_from_memory(file, size, &options, &model, &error), &error);
-    free(file);
+    pydnet_model *model = load_arch_options("pydnet", 13, GEN_LAYOUT_CANONICAL, &options);
     if (model == NULL) {
         return;
     }
+    pydnet_error error;
     CHECK(pydnet_workspace_bytes(NULL) == 0);
     const int32_t nh = 192, nw = 320, level = 3;
     const int32_t frames[][2] = {{nh, nw}, {150, 260}}; /* in place, resized */
