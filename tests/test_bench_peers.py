@@ -329,6 +329,31 @@ def test_bench_busy_machine_mode(weights):
     assert all(float(v) > 0 for row in rows for v in row[2:]), result.stdout
 
 
+def test_bench_scale_mode(weights):
+    """tools/bench.py --scale: the engine at --size and at the larger size, each a worker: the
+    two medians of each level, their ratio (the larger over the smaller, so above 1 for four
+    times the pixels), exit status 0; --scale with --busy is refused."""
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "tools" / "bench.py"), weights["torch"], "--size", "64x128",
+         "--scale", "128x256", "--levels", "1", "2", "--threads", "1", "--blocks", "2",
+         "--calls", "1", "--runtimes", "engine"],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "64x128 and 128x256 (4.00x the pixels)" in result.stdout, result.stdout
+    rows = [line.split() for line in result.stdout.splitlines() if line[:5].strip().isdigit()]
+    assert [int(row[0]) for row in rows] == [1, 2], result.stdout
+    for _, small, large, ratio in rows:
+        assert float(large) > float(small) > 0, result.stdout
+        assert float(ratio) == pytest.approx(float(large) / float(small), rel=2e-3, abs=2e-3)
+    refused = subprocess.run(
+        [sys.executable, str(ROOT / "tools" / "bench.py"), weights["torch"], "--scale",
+         "128x256", "--busy", "1"],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert refused.returncode == 2 and "--busy and --scale" in refused.stderr
+
+
 def test_profile_takes_the_algorithm_and_the_plan(weights):
     """tools/profile.py --conv and --plan are load()'s: every conv row names the algorithm asked
     for (stride-2 layers are always im2col), a plan overrides --conv for the layer it names, and a

@@ -4,6 +4,7 @@
     python tools/bench.py weights.bin [--threads 2] [--levels 1 2 3] [--size 256x512]
         [--model-shape mobile] [--runtimes engine engine:im2col onnxruntime openvino ...]
     python tools/bench.py weights.bin --busy 4 --levels 1 [--runtimes engine:CONV]
+    python tools/bench.py weights.bin --scale 512x1024 --levels 1 [--runtimes engine:CONV]
 
 Every runtime computes the same thing from the same weights: the disparity of one level resized
 to the input size (network, head and resize), in float32. Each peer runs its own model file, which
@@ -31,6 +32,10 @@ IROS18 weights file at 448x640 stands in for it (the head is a few ops on one ch
 
 --busy ROUNDS measures how the engine bears a busy machine instead: at 1 and at --threads threads,
 idle, beside one busy process and beside one per core (Python loops), alternating in ROUNDS rounds.
+
+--scale HxW measures how the engine's time grows with the input instead: the first engine of
+--runtimes at --size and at HxW, each in its own worker, alternating in --blocks blocks as the
+peers do; it prints both medians and their ratio beside the ratio of the pixels.
 
 Each runtime lives in its own worker process, and the runs alternate in blocks with a pause between
 them: thread pools spin for a while after their work (libomp for about 200 ms) and would otherwise
@@ -205,6 +210,11 @@ def main(argv: list[str] | None = None) -> int:
         "idle and beside 1 and one-per-core busy processes, in ROUNDS alternating rounds",
     )  # fmt: skip
     parser.add_argument(
+        "--scale", type=parse_size, default=None, metavar="HxW",
+        help="instead of the peers: the first engine of --runtimes at --size and at HxW, "
+        "alternating, and the ratio of their times",
+    )  # fmt: skip
+    parser.add_argument(
         "--runtimes", nargs="+",
         default=["engine", "torch", "onnxruntime", "openvino", "ncnn", "tflite"],
         help=f"engine, {', '.join(FORMATS)}, or engine@N:CONV: the engine at N threads and/or "
@@ -217,6 +227,8 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"unknown runtime {kind!r}")
     if args.threads < 1 or args.blocks < 1 or args.calls < 1 or args.busy < 0:
         parser.error("--threads, --blocks and --calls must be positive, --busy not negative")
+    if args.busy and args.scale is not None:
+        parser.error("--busy and --scale are two different measurements: pass one")
     if args.size is None:
         args.size = MOBILE_SIZE if args.model_shape == "mobile" else (256, 512)
     kinds = [k for k in dict.fromkeys(args.runtimes) if _available(k)]
@@ -242,7 +254,9 @@ def main(argv: list[str] | None = None) -> int:
                 file=sys.stderr,
             )
             return 2
-        x = model.prepare(load_image(None)[0], size=args.size)
+        photo = load_image(None)[0]
+        x = model.prepare(photo, size=args.size)
+        scaled = model.prepare(photo, size=args.scale) if args.scale is not None else None
         for level in args.levels:
             model.run_network(x[:64, :64].copy(), min(level, info.output_levels))
     except (pydnet_engine.PyDNetError, OSError) as e:
@@ -262,6 +276,11 @@ def main(argv: list[str] | None = None) -> int:
         if args.busy:
             first = next(k for k in kinds if k.startswith("engine"))
             return _measure_busy(first.partition(":")[2], spec, args)
+        if scaled is not None:
+            scaled_path = os.path.join(tmp, "scaled.npy")
+            np.save(scaled_path, scaled)
+            first = next(k for k in kinds if k.startswith("engine"))
+            return _measure_scale(first, spec, dict(spec, input=scaled_path), args)
         spec["models"], failed = _write_models(
             spec["weights"], args.levels, tuple(args.size), tmp, kinds
         )
@@ -286,16 +305,18 @@ def _measure(kinds, skipped, spec, args) -> int:
     return _report_differences(kinds, outputs, args.levels)
 
 
-def _start_workers(kinds, spec) -> tuple[dict, dict, dict]:
+def _start_workers(kinds, spec, specs: dict | None = None) -> tuple[dict, dict, dict]:
     """One worker process per runtime, ready: {kind: (process, conn)}, versions and outputs; a
     runtime that fails to start is dropped with a note. They start one after the other, so that
-    a peer choosing its fastest settings at start measures them on an otherwise idle bench."""
+    a peer choosing its fastest settings at start measures them on an otherwise idle bench.
+    specs: {label: (kind, spec)} instead, for workers of one kind on different inputs."""
     ctx = mp.get_context("spawn")
     workers: dict = {}
     versions, outputs = {}, {}
-    for kind in kinds:
+    jobs = specs if specs is not None else {kind: (kind, spec) for kind in kinds}
+    for kind, (runtime, worker_spec) in jobs.items():
         parent, child = ctx.Pipe()
-        process = ctx.Process(target=_worker, args=(kind, spec, child), daemon=True)
+        process = ctx.Process(target=_worker, args=(runtime, worker_spec, child), daemon=True)
         process.start()
         child.close()  # so that a worker that dies is an EOFError here, not a hang
         workers[kind] = (process, parent)
@@ -367,6 +388,37 @@ def _measure_busy(conv: str, spec: dict, args) -> int:
             print(
                 f"{level:5d}  {busy:4d}  {t1:9.2f}  {tn:10.2f}  {tn / idle:10.3f}  {tn / t1:17.3f}"
             )
+    return 0
+
+
+def _measure_scale(kind: str, spec: dict, scaled_spec: dict, args) -> int:
+    """The engine `kind` at --size and at --scale, one worker each, alternating in --blocks
+    blocks of --calls calls with pauses between them (as the peers are measured); prints the
+    medians and the ratio of the times beside the ratio of the pixels."""
+    (h, w), (sh, sw) = args.size, args.scale
+    small, large = f"{h}x{w}", f"{sh}x{sw}"
+    workers, versions, _ = _start_workers(
+        [], spec, {small: (kind, spec), large: (kind, scaled_spec)}
+    )
+    if len(workers) != 2:
+        return 2
+    times: dict = collections.defaultdict(list)
+    for block in range(args.blocks):
+        order = [small, large] if block % 2 == 0 else [large, small]
+        for level in args.levels:
+            for label in order:
+                times[(label, level)] += _block(workers, label, level, args.calls)
+                time.sleep(PAUSE_S)
+    _stop_workers(workers)
+    print(
+        f"{small} and {large} ({sh * sw / (h * w):.2f}x the pixels), {args.threads} threads, "
+        f"{args.blocks} blocks x {args.calls} calls; {versions[small]}"
+    )
+    print(f"median ms:\nlevel  {small:>10s}  {large:>10s}  {'ratio':>7s}")
+    for level in args.levels:
+        a = 1e3 * statistics.median(times[(small, level)])
+        b = 1e3 * statistics.median(times[(large, level)])
+        print(f"{level:5d}  {a:10.2f}  {b:10.2f}  {b / a:7.3f}")
     return 0
 
 
