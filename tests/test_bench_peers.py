@@ -332,7 +332,7 @@ def test_bench_busy_machine_mode(weights):
 def test_bench_scale_mode(weights):
     """tools/bench.py --scale: the engine at --size and at the larger size, each a worker: the
     two medians of each level, their ratio (the larger over the smaller, so above 1 for four
-    times the pixels), exit status 0; --scale with --busy is refused."""
+    times the pixels), exit status 0; --scale with --busy, or equal to --size, is refused."""
     result = subprocess.run(
         [sys.executable, str(ROOT / "tools" / "bench.py"), weights["torch"], "--size", "64x128",
          "--scale", "128x256", "--levels", "1", "2", "--threads", "1", "--blocks", "2",
@@ -344,14 +344,22 @@ def test_bench_scale_mode(weights):
     rows = [line.split() for line in result.stdout.splitlines() if line[:5].strip().isdigit()]
     assert [int(row[0]) for row in rows] == [1, 2], result.stdout
     for _, small, large, ratio in rows:
-        assert float(large) > float(small) > 0, result.stdout
-        assert float(ratio) == pytest.approx(float(large) / float(small), rel=2e-3, abs=2e-3)
+        a, b = float(small), float(large)
+        assert b > a > 0, result.stdout
+        # the medians are printed to 0.01 ms, the ratio is of the unrounded ones
+        assert abs(float(ratio) - b / a) <= b / a * (0.006 / a + 0.006 / b) + 0.001, result.stdout
     refused = subprocess.run(
         [sys.executable, str(ROOT / "tools" / "bench.py"), weights["torch"], "--scale",
          "128x256", "--busy", "1"],
         capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert refused.returncode == 2 and "--busy and --scale" in refused.stderr
+    same = subprocess.run(
+        [sys.executable, str(ROOT / "tools" / "bench.py"), weights["torch"], "--size", "64x128",
+         "--scale", "64x128"],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert same.returncode == 2 and "is --size" in same.stderr
 
 
 def test_profile_takes_the_algorithm_and_the_plan(weights):

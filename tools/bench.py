@@ -231,6 +231,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--busy and --scale are two different measurements: pass one")
     if args.size is None:
         args.size = MOBILE_SIZE if args.model_shape == "mobile" else (256, 512)
+    if args.scale is not None and tuple(args.scale) == tuple(args.size):
+        parser.error(f"--scale {args.scale[0]}x{args.scale[1]} is --size: pass another size")
     kinds = [k for k in dict.fromkeys(args.runtimes) if _available(k)]
     skipped = [k for k in args.runtimes if k not in kinds]
     if "engine" not in kinds:
@@ -397,6 +399,7 @@ def _measure_scale(kind: str, spec: dict, scaled_spec: dict, args) -> int:
     medians and the ratio of the times beside the ratio of the pixels."""
     (h, w), (sh, sw) = args.size, args.scale
     small, large = f"{h}x{w}", f"{sh}x{sw}"
+    threads = kind.partition(":")[0].partition("@")[2] or args.threads
     workers, versions, _ = _start_workers(
         [], spec, {small: (kind, spec), large: (kind, scaled_spec)}
     )
@@ -411,7 +414,7 @@ def _measure_scale(kind: str, spec: dict, scaled_spec: dict, args) -> int:
                 time.sleep(PAUSE_S)
     _stop_workers(workers)
     print(
-        f"{small} and {large} ({sh * sw / (h * w):.2f}x the pixels), {args.threads} threads, "
+        f"{small} and {large} ({sh * sw / (h * w):.2f}x the pixels), {threads} threads, "
         f"{args.blocks} blocks x {args.calls} calls; {versions[small]}"
     )
     print(f"median ms:\nlevel  {small:>10s}  {large:>10s}  {'ratio':>7s}")
