@@ -291,7 +291,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _measure(kinds, skipped, spec, args) -> int:
-    workers, versions, outputs = _start_workers(kinds, spec)
+    workers, versions, outputs = _start_workers({k: (k, spec) for k in kinds})
     skipped += [k for k in kinds if k not in workers]
     kinds = list(workers)
     times: dict = {(k, level): [] for k in kinds for level in args.levels}
@@ -307,15 +307,15 @@ def _measure(kinds, skipped, spec, args) -> int:
     return _report_differences(kinds, outputs, args.levels)
 
 
-def _start_workers(kinds, spec, specs: dict | None = None) -> tuple[dict, dict, dict]:
-    """One worker process per runtime, ready: {kind: (process, conn)}, versions and outputs; a
-    runtime that fails to start is dropped with a note. They start one after the other, so that
-    a peer choosing its fastest settings at start measures them on an otherwise idle bench.
-    specs: {label: (kind, spec)} instead, for workers of one kind on different inputs."""
+def _start_workers(jobs: dict) -> tuple[dict, dict, dict]:
+    """One worker process per label of jobs, {label: (runtime kind, spec)} (a label is the kind,
+    or names one of several workers of a kind on different inputs), ready: {label: (process,
+    conn)}, versions and outputs; a runtime that fails to start is dropped with a note. They
+    start one after the other, so that a peer choosing its fastest settings at start measures
+    them on an otherwise idle bench."""
     ctx = mp.get_context("spawn")
     workers: dict = {}
     versions, outputs = {}, {}
-    jobs = specs if specs is not None else {kind: (kind, spec) for kind in kinds}
     for kind, (runtime, worker_spec) in jobs.items():
         parent, child = ctx.Pipe()
         process = ctx.Process(target=_worker, args=(runtime, worker_spec, child), daemon=True)
@@ -352,7 +352,7 @@ def _measure_busy(conv: str, spec: dict, args) -> int:
     issue sets bounds on."""
     suffix = f":{conv}" if conv else ""
     one, many = f"engine@1{suffix}", f"engine@{args.threads}{suffix}"
-    workers, versions, _ = _start_workers([one, many], spec)
+    workers, versions, _ = _start_workers({one: (one, spec), many: (many, spec)})
     if len(workers) != 2:
         return 2
     loads = [0, 1, os.cpu_count() or 1]
@@ -400,9 +400,7 @@ def _measure_scale(kind: str, spec: dict, scaled_spec: dict, args) -> int:
     (h, w), (sh, sw) = args.size, args.scale
     small, large = f"{h}x{w}", f"{sh}x{sw}"
     threads = kind.partition(":")[0].partition("@")[2] or args.threads
-    workers, versions, _ = _start_workers(
-        [], spec, {small: (kind, spec), large: (kind, scaled_spec)}
-    )
+    workers, versions, _ = _start_workers({small: (kind, spec), large: (kind, scaled_spec)})
     if len(workers) != 2:
         return 2
     times: dict = collections.defaultdict(list)

@@ -844,11 +844,12 @@ static void test_workspace_reuse(void) {
     pydnet_free(model);
 }
 
-/* The steps of the workspace's plan that keep their weights (and *last, the last one's layer). */
-static int kept_steps(const pydnet_workspace *ws, pyd_conv_layer **last) {
+/* The steps of the workspace's plan that keep their weights, only those in band-fused groups if
+ * `grouped` (and *last, the last one's layer). */
+static int kept_steps(const pydnet_workspace *ws, int grouped, pyd_conv_layer **last) {
     int count = 0;
     for (int32_t i = 0; ws != NULL && ws->plan != NULL && i < ws->plan->step_count; i++) {
-        if (ws->plan->steps[i].kept) {
+        if (ws->plan->steps[i].kept && (!grouped || ws->plan->steps[i].group >= 0)) {
             *last = (pyd_conv_layer *)(uintptr_t)ws->plan->steps[i].conv;
             count++;
         }
@@ -878,7 +879,7 @@ static void test_kept_weights(void) {
     CHECK_OK(pydnet_workspace_create(model, &ws, &error), &error);
     CHECK_OK(pydnet_infer_frame(model, ws, &frame, h, w, level, first, h, w, &error), &error);
     pyd_conv_layer *kept = NULL;
-    const int count = kept_steps(ws, &kept);
+    const int count = kept_steps(ws, 0, &kept);
     CHECK_MSG(count >= 2, "level %d at %dx%d keeps the weights of %d layers", (int)level, (int)h,
               (int)w, count);
     CHECK_MSG(pydnet_workspace_bytes(ws) <= pydnet_workspace_size(model, 1, h, w),
@@ -946,7 +947,6 @@ static void test_kept_weights_paths(void) {
         pydnet_workspace *ws = NULL;
         CHECK_OK(pydnet_workspace_create(model, &ws, &error), &error);
         CHECK(pydnet_workspace_bytes(ws) == 0);
-        int grouped = 0;
         for (int pass = 0; pass < 2 && ws != NULL; pass++) {
             CHECK_OK(pydnet_infer_frame(model, ws, &frame, nh, nw, level, got, h, w, &error),
                      &error);
@@ -954,9 +954,8 @@ static void test_kept_weights_paths(void) {
                       "frame %dx%d, pass %d: another result than the stateless pass", (int)h,
                       (int)w, pass);
         }
-        for (int32_t i = 0; ws != NULL && ws->plan != NULL && i < ws->plan->step_count; i++) {
-            grouped += ws->plan->steps[i].kept && ws->plan->steps[i].group >= 0;
-        }
+        pyd_conv_layer *last = NULL;
+        const int grouped = kept_steps(ws, 1, &last);
         CHECK_MSG(grouped >= 1, "frame %dx%d: no kept layer in a band-fused group", (int)h,
                   (int)w);
         CHECK_MSG(pydnet_workspace_bytes(ws) <= pydnet_workspace_size(model, 1, nh, nw),
@@ -979,8 +978,8 @@ static void test_kept_weights_paths(void) {
                                     &views, &error),
              &error);
     pyd_conv_layer *last = NULL;
-    CHECK_MSG(views > 0 && kept_steps(ws, &last) == 0, "a hook's pass kept %d layers' weights",
-              kept_steps(ws, &last));
+    const int kept = kept_steps(ws, 0, &last);
+    CHECK_MSG(views > 0 && kept == 0, "a hook's pass kept %d layers' weights", kept);
     pydnet_workspace_free(ws);
     free(image);
     free(out);
