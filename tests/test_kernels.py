@@ -525,20 +525,22 @@ def test_conv3x3_column_stacks(kernel, stride, padding):
     check_conv(kernel, x, wt, b, stride, padding, LEAKY, 0.2, threads=(1, 2, 3))
 
 
+@pytest.mark.parametrize("padding", ["tf_same", "torch"])
 @pytest.mark.parametrize("cout", [7, 16])
 @pytest.mark.parametrize("cin", [3, 16])
 @pytest.mark.parametrize("stride", [1, 2])
 @pytest.mark.parametrize("kernel", KERNEL_PARAMS)
-def test_conv3x3_row_kernels(kernel, stride, cin, cout):
-    """The layers of at most 16 output channels whose rows run as column stacks (conv1a and
-    conv1b's channel counts: 3 or 16 in), which AVX-512 computes with a row kernel where it has
-    one: rows of 56 and 250 output pixels (24-pixel calls ending in 8 and 10), threads 1, 2 and
-    3 bitwise equal."""
+def test_conv3x3_row_kernels(kernel, stride, cin, cout, padding):
+    """The layers of at most 16 output channels whose wide rows run as column stacks or, where
+    AVX-512 has one, a row kernel on the input rows in place (conv1a and conv1b's channel
+    counts: 3 or 16 in): rows of 56 and 250 output pixels (24-pixel calls ending in 8 and 10),
+    the input's first column padded or not at stride 2 (torch's padding or TF's), threads 1, 2
+    and 3 bitwise equal."""
     for out_w in (56, 250):
-        in_w = out_w * stride
+        in_w = out_w * stride if padding == "tf_same" else out_w * stride - (stride - 1)
         x, wt, b = conv_case(out_w + cin + cout, 2 * stride + 1, in_w, cin, cout)
-        assert conv_geometry(in_w, stride, "tf_same")[0] == out_w
-        check_conv(kernel, x, wt, b, stride, "tf_same", LEAKY, 0.2, threads=(1, 2, 3))
+        assert conv_geometry(in_w, stride, padding)[0] == out_w
+        check_conv(kernel, x, wt, b, stride, padding, LEAKY, 0.2, threads=(1, 2, 3))
 
 
 @pytest.mark.parametrize("out_h,out_w", [(4, 0), (0, 6), (0, 4)])

@@ -183,6 +183,60 @@ static void stack_columns(const pyd_conv3x3_shape *s, const void *input, int32_t
     }
 }
 
+/* The three input rows of a row kernel's call (kernels.h) on the pixels of output row oy from
+ * column ox on: `entries` columns of cin floats each from input column ox * stride - pad_left
+ * on. The input's own rows where every one of those columns is inside it and its pixels are cin
+ * floats; else copies in `scratch` (3 * entries * cin floats), zero outside the input, 8-bit taps
+ * converted, with the values a column stack holds. */
+static void row_inputs(const pyd_conv3x3_shape *s, const void *input, int32_t oy, int32_t ox,
+                       size_t entries, float *scratch, const float *in[3]) {
+    const size_t cin = (size_t)s->in_channels, row_stride = row_elements(s);
+    const int64_t ix0 = (int64_t)ox * s->stride - s->pad_left;
+    /* Columns [lo, hi) of the call are inside the input's columns. */
+    const size_t lo = ix0 < 0 ? (size_t)-ix0 : 0;
+    const int64_t right = (int64_t)s->in_width - ix0;
+    size_t hi = right < 0 ? 0 : (size_t)right < entries ? (size_t)right : entries;
+    hi = hi < lo ? lo : hi;
+    const int direct = s->in_format == PYD_INPUT_F32 && s->in_stride == s->in_channels &&
+                       lo == 0 && hi == entries;
+    for (int32_t ky = 0; ky < 3; ky++) {
+        const int32_t iy = oy * s->stride - s->pad_top + ky;
+        const int inside = iy >= 0 && iy < s->in_height;
+        if (direct && inside) {
+            in[ky] = (const float *)input + (size_t)iy * row_stride + (size_t)ix0 * cin;
+            continue;
+        }
+        float *dst = scratch + (size_t)ky * entries * cin;
+        in[ky] = dst;
+        if (!inside || lo == hi) {
+            memset(dst, 0, entries * cin * sizeof(float));
+            continue;
+        }
+        memset(dst, 0, lo * cin * sizeof(float));
+        memset(dst + hi * cin, 0, (entries - hi) * cin * sizeof(float));
+        const size_t first = (size_t)(ix0 + (int64_t)lo);
+        if (s->in_format != PYD_INPUT_F32) {
+            const uint8_t *src = (const uint8_t *)input + (size_t)iy * row_stride + 3 * first;
+            const float scale = 1.0f / 255.0f;
+            float *run = dst + 3 * lo;
+            for (size_t i = 0; i < 3 * (hi - lo); i++) { /* a loop that vectorises */
+                run[i] = (float)src[i] * scale;
+            }
+            if (s->in_format == PYD_INPUT_BGR_U8) {
+                for (size_t i = 0; i < hi - lo; i++) {
+                    const float blue = run[3 * i];
+                    run[3 * i] = run[3 * i + 2];
+                    run[3 * i + 2] = blue;
+                }
+            }
+        } else {
+            const size_t pixel = (size_t)s->in_stride;
+            copy_runs(dst + lo * cin, cin, (const float *)input + (size_t)iy * row_stride +
+                      first * pixel, pixel, hi - lo, cin);
+        }
+    }
+}
+
 /* Gathers the 3x3 patches of output pixels [first, first + count) into rows of `panel`, and
  * zero rows up to `rows` so that the last micro-kernel tile reads defined values. */
 static void im2col_panel(const pyd_conv3x3_shape *s, const void *input, size_t first, size_t count,
@@ -232,12 +286,15 @@ size_t pyd_conv3x3_job_init(pyd_conv3x3_job *job, int threads) {
     if (8 * (row_tiles * mr - width) <= width) {
         /* Column stacks, a task a segment of a row: the longest that fits the scratch, cut into
          * equal segments until there are four tasks a thread where the layer has the rows. */
-        /* A row kernel where there is one (at most 16 output channels: one block). It reads
-         * the pixels of its last call rounded up to four, which the stack has: it holds whole
-         * micro-kernel tiles of mr pixels, a multiple of four. */
-        job->rows = blocks == 1 && mr % 4 == 0
-                        ? pyd_select_conv_rows(job->ukernel, s->in_channels, s->stride)
-                        : NULL;
+        /* A row kernel where there is one (at most 16 output channels: one block), on the
+         * input rows in place or on copies of a call's columns, which the scratch holds. */
+        job->rows = blocks == 1 ? pyd_select_conv_rows(job->ukernel, s->in_channels, s->stride)
+                                : NULL;
+        if (job->rows != NULL &&
+            3 * stack_entries(1, job->rows->mr, (size_t)s->stride) * cin >
+                pyd_conv3x3_scratch_floats(s->in_channels, (uint32_t)mr)) {
+            job->rows = NULL;
+        }
         const size_t fit = pyd_conv3x3_scratch_floats(s->in_channels, (uint32_t)mr) / (3 * cin);
         size_t segment = ((fit - 3) / (size_t)s->stride + 1) / mr;
         segment = segment < 1 ? 1 : segment > row_tiles ? row_tiles : segment;
@@ -302,17 +359,20 @@ void pyd_conv3x3_task(void *context, uint32_t thread, size_t task) {
         count = width - ox < segment ? width - ox : segment;
         lda = (size_t)s->stride * 3 * cin;
         step = mr * lda;
-        stack_columns(s, job->input, (int32_t)oy, (int32_t)ox * s->stride - s->pad_left,
-                      stack_entries(div_up(count, mr), mr, (size_t)s->stride), scratch);
         if (job->rows != NULL) { /* one block of output channels (job init) */
             const size_t rmr = job->rows->mr;
             for (size_t p = 0; p < count; p += rmr) {
-                job->rows->fn(count - p < rmr ? count - p : rmr, cout, scratch + p * lda,
-                              job->packed, bias, job->output + (first + p) * ldc, ldc,
-                              s->activation, s->alpha);
+                const size_t n = count - p < rmr ? count - p : rmr;
+                const float *in[3];
+                row_inputs(s, job->input, (int32_t)oy, (int32_t)(ox + p),
+                           ((n + 3) / 4 * 4 - 1) * (size_t)s->stride + 3, scratch, in);
+                job->rows->fn(n, cout, in, job->packed, bias, job->output + (first + p) * ldc,
+                              ldc, s->activation, s->alpha);
             }
             return;
         }
+        stack_columns(s, job->input, (int32_t)oy, (int32_t)ox * s->stride - s->pad_left,
+                      stack_entries(div_up(count, mr), mr, (size_t)s->stride), scratch);
     } else {
         const size_t head = job->head_panels;
         first = part < head ? part * job->panel_pixels

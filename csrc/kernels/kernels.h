@@ -151,12 +151,13 @@ typedef struct pyd_gemm_ukernel {
     uint32_t mr, nr;
 } pyd_gemm_ukernel;
 
-/* Row kernel contract (conv3x3_rows_*.c): n <= mr consecutive output pixels of one row of a
- * column stack (conv3x3_im2col.c), pixel p's patch being entries p * stride .. p * stride + 2 of
- * 3 * cin floats from `stack` on; the stack holds the entries of the pixels up to n rounded up
- * to a multiple of 4. b: the layer's im2col-packed weights of one block (pyd_conv3x3_pack at
- * nr); c: n rows of ldc floats, nr channels each, written with bias and activation. */
-typedef void pyd_conv_rows_fn(size_t n, size_t nr, const float *stack, const float *b,
+/* Row kernel contract (conv3x3_rows_*.c): n <= mr consecutive output pixels of one row, pixel
+ * p's patch being columns p * stride .. p * stride + 2 of the three input rows in[0], in[1],
+ * in[2] (ky = 0, 1, 2), cin floats a column; each row holds the columns of the pixels up to n
+ * rounded up to a multiple of 4. b: the layer's im2col-packed weights of one block
+ * (pyd_conv3x3_pack at nr); c: n rows of ldc floats, nr channels each, written with bias and
+ * activation. */
+typedef void pyd_conv_rows_fn(size_t n, size_t nr, const float *const *in, const float *b,
                               const float *bias, float *c, size_t ldc, int32_t activation,
                               float alpha);
 
@@ -268,7 +269,7 @@ typedef struct pyd_conv3x3_job {
     size_t segment_tiles, segments_per_row;
     size_t panel_pixels, head_panels;
     size_t groups;
-    const pyd_conv_rows *rows;  /* set by the init: the stacks' row kernel, NULL: the GEMM's */
+    const pyd_conv_rows *rows;  /* set by the init: the wide rows' row kernel, NULL: the GEMM */
 } pyd_conv3x3_job;
 size_t pyd_conv3x3_job_init(pyd_conv3x3_job *job, int threads);
 void pyd_conv3x3_task(void *job, uint32_t thread, size_t task);

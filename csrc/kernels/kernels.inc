@@ -10,8 +10,8 @@
  *                                            pyd_wino{2,4,6}_{input,output,weights}__suffix
  *   PYD_DOT3X3(isa, suffix)                  the row function of the 3x3 convolution to one
  *                                            channel, pyd_dot3x3__suffix
- *   PYD_CONV_ROWS(isa, fn, mr, nr, cin, s)   a row kernel of the 3x3 convolution on column
- *                                            stacks: up to mr pixels of nr channels, for cin
+ *   PYD_CONV_ROWS(isa, fn, mr, nr, cin, s)   a row kernel of the 3x3 convolution on three
+ *                                            input rows: up to mr pixels of nr channels, for cin
  *                                            input channels and stride s, weights packed for
  *                                            the ISA's GEMM micro-kernel of the same nr
  * isa is a pydnet_isa value without its prefix. An ISA without transforms uses the portable ones,

@@ -133,10 +133,10 @@ static void test_gemm_ukernels(void) {
 }
 
 /* Every row kernel of the build (pyd_conv_rows_at) on every pixel count and on 1, 9 and 16
- * channels, against naive C in double over the same stack and packed weights; the stack holds
- * exactly the entries the contract asks for (malloc'd, so that a read past them is a sanitizer
- * error), the output is NaN-filled and checked for writes outside its n x nr block. And the
- * selection: a kernel for exactly its ISA, nr, input channels and stride. */
+ * channels, against naive C in double over the same input rows and packed weights; each row
+ * holds exactly the columns the contract asks for (malloc'd apart, so that a read past one is a
+ * sanitizer error), the output is NaN-filled and checked for writes outside its n x nr block.
+ * And the selection: a kernel for exactly its ISA, nr, input channels and stride. */
 static void test_conv_rows(void) {
     uint64_t state = 17;
     for (int32_t i = 0; pyd_conv_rows_at(i) != NULL; i++) {
@@ -163,11 +163,16 @@ static void test_conv_rows(void) {
         int ok = 1;
         for (size_t n = 1; n <= r->mr && ok; n++) {
             const size_t entries = ((n + 3) / 4 * 4 - 1) * stride + 3;
-            float *stack = xmalloc(entries * width * sizeof(float));
+            float *in[3];
+            for (int ky = 0; ky < 3; ky++) {
+                in[ky] = xmalloc(entries * cin * sizeof(float));
+            }
             for (size_t j = 0; j < sizeof nrs / sizeof nrs[0] && ok; j++) {
                 const size_t nr = nrs[j];
                 for (int32_t act = 0; act < 2 && ok; act++) {
-                    fill_uniform(stack, entries * width, &state);
+                    for (int ky = 0; ky < 3; ky++) {
+                        fill_uniform(in[ky], entries * cin, &state);
+                    }
                     memset(b, 0, k * NR * sizeof(float));
                     memset(bias, 0, NR * sizeof(float));
                     for (size_t p = 0; p < k; p++) {
@@ -175,7 +180,7 @@ static void test_conv_rows(void) {
                     }
                     fill_uniform(bias, nr, &state);
                     fill_nan(c, (r->mr + 1) * ldc);
-                    r->fn(n, nr, stack, b, bias, c, ldc, act, 0.2f);
+                    r->fn(n, nr, (const float *const *)in, b, bias, c, ldc, act, 0.2f);
                     for (size_t p = 0; p <= r->mr && ok; p++) {
                         for (size_t co = 0; co < ldc && ok; co++) {
                             const float got = c[p * ldc + co];
@@ -186,7 +191,8 @@ static void test_conv_rows(void) {
                             }
                             double ref = bias[co], abs_sum = fabs((double)bias[co]);
                             for (size_t q = 0; q < k; q++) { /* q = kx * width + ky * cin + ci */
-                                const double t = (double)stack[(p * stride) * width + q] *
+                                const size_t kx = q / width, ky = q % width / cin, ci = q % cin;
+                                const double t = (double)in[ky][(p * stride + kx) * cin + ci] *
                                                  (double)b[q * NR + co];
                                 ref += t;
                                 abs_sum += fabs(t);
@@ -200,7 +206,9 @@ static void test_conv_rows(void) {
                     }
                 }
             }
-            free(stack);
+            for (int ky = 0; ky < 3; ky++) {
+                free(in[ky]);
+            }
         }
         printf("    %s (%ux%u, cin %d, stride %d): every n\n", r->name, (unsigned)r->mr,
                (unsigned)r->nr, (int)r->in_channels, (int)r->stride);
