@@ -18,7 +18,7 @@ PYDNET_SOURCES += src/version.c
 # called only when the CPU supports them (kernels/dispatch.c). Never -march=native.
 PYDNET_SOURCES_X86_64 = kernels/gemm_avx2.c kernels/gemm_avx512.c \
 	kernels/winograd_avx2.c kernels/winograd_avx512.c kernels/dot3x3_avx2.c \
-	kernels/conv3x3_rows_avx512.c
+	kernels/dot3x3_avx512.c kernels/conv3x3_rows_avx512.c
 PYDNET_SOURCES_AARCH64 = kernels/gemm_neon.c kernels/winograd_neon.c kernels/dot3x3_neon.c
 
 PYDNET_FLAGS_gemm_avx2 = -mavx2 -mfma
@@ -26,6 +26,7 @@ PYDNET_FLAGS_gemm_avx512 = -mavx512f -mfma
 PYDNET_FLAGS_winograd_avx2 = -mavx2 -mfma
 PYDNET_FLAGS_winograd_avx512 = -mavx512f -mfma
 PYDNET_FLAGS_dot3x3_avx2 = -mavx2 -mfma
+PYDNET_FLAGS_dot3x3_avx512 = -mavx512f -mfma
 PYDNET_FLAGS_conv3x3_rows_avx512 = -mavx512f -mfma
 
 PYDNET_CFLAGS = -std=c11 -O3 -pthread -fvisibility=hidden

@@ -211,10 +211,9 @@ const pyd_wino_transforms *pyd_select_winograd(int32_t isa, int32_t m) {
 }
 
 const pyd_dot3x3 *pyd_select_dot3x3(int32_t isa) {
-    const int32_t want = isa == PYDNET_ISA_AVX512 ? PYDNET_ISA_AVX2 : isa;
     const pyd_dot3x3 *portable = NULL;
     for (size_t i = 0; i < DOT3X3_COUNT; i++) {
-        if (dot3x3s[i].isa == want) {
+        if (dot3x3s[i].isa == isa) {
             return &dot3x3s[i];
         }
         if (dot3x3s[i].isa == PYDNET_ISA_SCALAR) {

@@ -5,16 +5,8 @@
  * Compiled with -mavx2 -mfma alone. */
 #include <immintrin.h>
 
+#include "dot3x3_x86.h"
 #include "kernels.h"
-
-/* The eight lanes of a[i] summed, for i < 8, as one vector. */
-static inline __m256 reduce8(const __m256 a[8]) {
-    const __m256 t0 = _mm256_hadd_ps(a[0], a[1]), t1 = _mm256_hadd_ps(a[2], a[3]);
-    const __m256 t2 = _mm256_hadd_ps(a[4], a[5]), t3 = _mm256_hadd_ps(a[6], a[7]);
-    const __m256 u0 = _mm256_hadd_ps(t0, t1), u1 = _mm256_hadd_ps(t2, t3);
-    return _mm256_add_ps(_mm256_permute2f128_ps(u0, u1, 0x20),
-                         _mm256_permute2f128_ps(u0, u1, 0x31));
-}
 
 static inline float sum8(__m256 v) {
     __m128 s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
@@ -47,17 +39,9 @@ void pyd_dot3x3__avx2(const float *const *rows, const float *const *weights, siz
                 }
             }
         }
-        const __m256 sums = _mm256_add_ps(_mm256_add_ps(reduce8(acc), _mm256_loadu_ps(tail)),
-                                          _mm256_set1_ps(bias));
-        if (out_stride == 1) {
-            _mm256_storeu_ps(out + p, sums);
-        } else {
-            float s[8];
-            _mm256_storeu_ps(s, sums);
-            for (int i = 0; i < 8; i++) {
-                out[(p + (size_t)i) * out_stride] = s[i];
-            }
-        }
+        const __m256 sums = _mm256_add_ps(
+            _mm256_add_ps(pyd_dot3x3_reduce8(acc), _mm256_loadu_ps(tail)), _mm256_set1_ps(bias));
+        pyd_dot3x3_store8(out + p * out_stride, out_stride, sums);
     }
     for (; p < n; p++) {
         __m256 acc = _mm256_setzero_ps();

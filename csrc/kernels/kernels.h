@@ -215,8 +215,8 @@ const pyd_gemm_ukernel *pyd_select_gemm(int32_t isa, int32_t out_channels);
 /* The Winograd F(m, 3) transforms of the ISA (the portable ones if it has none); m is 2, 4 or
  * 6. */
 const pyd_wino_transforms *pyd_select_winograd(int32_t isa, int32_t m);
-/* The row function of the 3x3 convolution to one channel for the ISA (AVX-512: AVX2's; the
- * portable one if it has none). */
+/* The row function of the 3x3 convolution to one channel for the ISA (the portable one if it
+ * has none). */
 const pyd_dot3x3 *pyd_select_dot3x3(int32_t isa);
 /* The row kernel for a layer of `in_channels` inputs and `stride` whose GEMM micro-kernel is
  * `ukernel` (same ISA and nr), NULL if the build has none. pyd_conv_rows_at: the row kernel at

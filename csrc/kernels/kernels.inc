@@ -15,7 +15,7 @@
  *                                            input channels and stride s, weights packed for
  *                                            the ISA's GEMM micro-kernel of the same nr
  * isa is a pydnet_isa value without its prefix. An ISA without transforms uses the portable ones,
- * and AVX-512 the AVX2 row function (every AVX-512 CPU has AVX2; one channel is no wider).
+ * and an ISA without a row function of its own (none today) the portable one.
  */
 PYD_GEMM_UKERNEL(SCALAR, pyd_f32_gemm_ukernel_8x8__scalar, 8, 8)
 PYD_WINO_TRANSFORMS(SCALAR, scalar)
@@ -28,6 +28,7 @@ PYD_DOT3X3(AVX2, avx2)
 PYD_GEMM_UKERNEL(AVX512, pyd_f32_gemm_ukernel_14x32__avx512, 14, 32)
 PYD_GEMM_UKERNEL(AVX512, pyd_f32_gemm_ukernel_28x16__avx512, 28, 16)
 PYD_WINO_TRANSFORMS(AVX512, avx512)
+PYD_DOT3X3(AVX512, avx512)
 PYD_CONV_ROWS(AVX512, pyd_f32_conv3x3_rows_c3s2_24x16__avx512, 24, 16, 3, 2)
 PYD_CONV_ROWS(AVX512, pyd_f32_conv3x3_rows_c3s1_24x16__avx512, 24, 16, 3, 1)
 PYD_CONV_ROWS(AVX512, pyd_f32_conv3x3_rows_c16s1_24x16__avx512, 24, 16, 16, 1)
