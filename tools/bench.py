@@ -83,6 +83,13 @@ IROS18 = {"encoder_channels": (16, 32, 64, 96, 128, 192), "decoder_channels": (9
 # ----------------------------------------------------------------------------- workers
 
 
+def _parse_kind(kind: str) -> tuple[str, str, str]:
+    """A runtime kind "base@N:CONV" as (base, N, CONV), the last two "" where absent."""
+    head, _, conv = kind.partition(":")
+    base, _, count = head.partition("@")
+    return base, count, conv
+
+
 def _runner(kind: str, spec: dict):
     """A dict level -> run() (returns the HxW output) for one runtime, set up in the worker, and
     its version. A kind "engine@N:CONV" is the engine at N threads with convolution algorithm CONV
@@ -90,8 +97,7 @@ def _runner(kind: str, spec: dict):
     the plan of this machine (load(plan="measure"), measured or taken from the plan cache)."""
     threads, levels = spec["threads"], spec["levels"]
     x = np.load(spec["input"])  # HxWx3 float32 at the network size
-    base, _, conv = kind.partition(":")
-    base, _, count = base.partition("@")
+    base, count, conv = _parse_kind(kind)
     if count:
         threads = int(count)
     runs = {}
@@ -173,14 +179,13 @@ def _write_models(weights: str, levels, size, tmp: str, kinds: list[str]) -> tup
 
 
 def _available(kind: str) -> bool:
-    base = kind.partition(":")[0].partition("@")[0]
+    base = _parse_kind(kind)[0]
     needs = ["pydnet_engine"] if base == "engine" else NEEDS[base]
     return all(importlib.util.find_spec(n) is not None for n in needs)
 
 
 def _check_runtime(kind: str) -> bool:
-    head, _, conv = kind.partition(":")
-    base, _, count = head.partition("@")
+    base, count, conv = _parse_kind(kind)
     if base != "engine":
         return base in FORMATS and not (count or conv)
     return (not count or (count.isdigit() and int(count) >= 1)) and (
@@ -277,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
         }  # fmt: skip
         if args.busy:
             first = next(k for k in kinds if k.startswith("engine"))
-            return _measure_busy(first.partition(":")[2], spec, args)
+            return _measure_busy(_parse_kind(first)[2], spec, args)
         if scaled is not None:
             scaled_path = os.path.join(tmp, "scaled.npy")
             np.save(scaled_path, scaled)
@@ -399,7 +404,7 @@ def _measure_scale(kind: str, spec: dict, scaled_spec: dict, args) -> int:
     medians and the ratio of the times beside the ratio of the pixels."""
     (h, w), (sh, sw) = args.size, args.scale
     small, large = f"{h}x{w}", f"{sh}x{sw}"
-    threads = kind.partition(":")[0].partition("@")[2] or args.threads
+    threads = _parse_kind(kind)[1] or args.threads
     workers, versions, _ = _start_workers({small: (kind, spec), large: (kind, scaled_spec)})
     if len(workers) != 2:
         return 2
