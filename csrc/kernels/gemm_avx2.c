@@ -6,6 +6,12 @@
 
 #include "kernels.h"
 
+/* The lanes below nr (0..8) of a row of eight, for a masked store. */
+static inline __m256i lanes_below(size_t nr) {
+    return _mm256_cmpgt_epi32(_mm256_set1_epi32((int)nr),
+                              _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
+}
+
 #define PYD_ROW6(X) X(0) X(1) X(2) X(3) X(4) X(5)
 
 /* The first `rows` rows of a tile, a constant where the kernel below inlines it, so that a tail
@@ -32,31 +38,27 @@ tile_6x16(size_t rows, size_t mr, size_t nr, size_t k, const float *a, size_t ld
         PYD_ROW6(PYD_FMA)
 #undef PYD_FMA
     }
-    __m256 out[6][2] = {{c00, c01}, {c10, c11}, {c20, c21}, {c30, c31}, {c40, c41}, {c50, c51}};
-    if (activation == PYD_ACTIVATION_LEAKY_RELU) {
-        /* max(x, alpha x) is leaky ReLU for 0 <= alpha <= 1, which the loader guarantees. */
-        const __m256 va = _mm256_set1_ps(alpha);
-        for (size_t i = 0; i < rows; i++) {
-            out[i][0] = _mm256_max_ps(out[i][0], _mm256_mul_ps(out[i][0], va));
-            out[i][1] = _mm256_max_ps(out[i][1], _mm256_mul_ps(out[i][1], va));
-        }
+    /* Stored row by row from the accumulators (an array of them went through the stack: about
+     * 100 cycles a call, a third of a Winograd GEMM's call at 24 input channels). */
+    const __m256 va = _mm256_set1_ps(alpha);
+    const int act = activation == PYD_ACTIVATION_LEAKY_RELU;
+    const __m256i m0 = lanes_below(nr < 8 ? nr : 8), m1 = lanes_below(nr > 8 ? nr - 8 : 0);
+#define PYD_STORE(i)                                                                              \
+    if ((i) < rows && (i) < mr) {                                                                 \
+        if (act) { /* max(x, alpha x) is leaky ReLU for 0 <= alpha <= 1 (the loader checks) */   \
+            c##i##0 = _mm256_max_ps(c##i##0, _mm256_mul_ps(c##i##0, va));                        \
+            c##i##1 = _mm256_max_ps(c##i##1, _mm256_mul_ps(c##i##1, va));                        \
+        }                                                                                         \
+        if (nr >= 16) {                                                                           \
+            _mm256_storeu_ps(c + (i) * ldc, c##i##0);                                             \
+            _mm256_storeu_ps(c + (i) * ldc + 8, c##i##1);                                         \
+        } else {                                                                                  \
+            _mm256_maskstore_ps(c + (i) * ldc, m0, c##i##0);                                      \
+            _mm256_maskstore_ps(c + (i) * ldc + 8, m1, c##i##1);                                  \
+        }                                                                                         \
     }
-    const size_t stored = mr < rows ? mr : rows;
-    if (nr >= 16) {
-        for (size_t i = 0; i < stored; i++) {
-            _mm256_storeu_ps(c + i * ldc, out[i][0]);
-            _mm256_storeu_ps(c + i * ldc + 8, out[i][1]);
-        }
-    } else {
-        float tile[16];
-        for (size_t i = 0; i < stored; i++) {
-            _mm256_storeu_ps(tile, out[i][0]);
-            _mm256_storeu_ps(tile + 8, out[i][1]);
-            for (size_t j = 0; j < nr; j++) {
-                c[i * ldc + j] = tile[j];
-            }
-        }
-    }
+    PYD_ROW6(PYD_STORE)
+#undef PYD_STORE
 }
 #undef PYD_ROW6
 
@@ -74,11 +76,6 @@ void pyd_f32_gemm_ukernel_6x16__avx2(size_t mr, size_t nr, size_t k, const float
     default: PYD_TILE(6); break;
     }
 #undef PYD_TILE
-}
-
-/* The lanes below nr (1..7) of a row, for a masked store. */
-static __m256i lanes_below(size_t nr) {
-    return _mm256_cmpgt_epi32(_mm256_set1_epi32((int)nr), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
 }
 
 #define PYD_ROW12(X) X(0) X(1) X(2) X(3) X(4) X(5) X(6) X(7) X(8) X(9) X(10) X(11)
@@ -102,24 +99,22 @@ tile_12x8(size_t rows, size_t mr, size_t nr, size_t k, const float *a, size_t ld
         PYD_ROW12(PYD_FMA)
 #undef PYD_FMA
     }
-    __m256 out[12] = {c0, c1, c2, c3, c4, c5, c6, c7, c8, c9, c10, c11};
-    if (activation == PYD_ACTIVATION_LEAKY_RELU) {
-        const __m256 va = _mm256_set1_ps(alpha); /* max(x, alpha x), as above */
-        for (size_t i = 0; i < rows; i++) {
-            out[i] = _mm256_max_ps(out[i], _mm256_mul_ps(out[i], va));
-        }
+    const __m256 va = _mm256_set1_ps(alpha); /* max(x, alpha x), as above */
+    const int act = activation == PYD_ACTIVATION_LEAKY_RELU;
+    const __m256i mask = lanes_below(nr < 8 ? nr : 8);
+#define PYD_STORE(i)                                                                              \
+    if ((i) < rows && (i) < mr) {                                                                 \
+        if (act) {                                                                                \
+            c##i = _mm256_max_ps(c##i, _mm256_mul_ps(c##i, va));                                  \
+        }                                                                                         \
+        if (nr >= 8) {                                                                            \
+            _mm256_storeu_ps(c + (i) * ldc, c##i);                                                \
+        } else {                                                                                  \
+            _mm256_maskstore_ps(c + (i) * ldc, mask, c##i);                                       \
+        }                                                                                         \
     }
-    const size_t stored = mr < rows ? mr : rows;
-    if (nr >= 8) {
-        for (size_t i = 0; i < stored; i++) {
-            _mm256_storeu_ps(c + i * ldc, out[i]);
-        }
-    } else {
-        const __m256i mask = lanes_below(nr);
-        for (size_t i = 0; i < stored; i++) {
-            _mm256_maskstore_ps(c + i * ldc, mask, out[i]);
-        }
-    }
+    PYD_ROW12(PYD_STORE)
+#undef PYD_STORE
 }
 
 void pyd_f32_gemm_ukernel_12x8__avx2(size_t mr, size_t nr, size_t k, const float *a, size_t lda,
