@@ -110,8 +110,11 @@ static void test_gemm_ukernels(void) {
             continue;
         }
         const size_t MR = (size_t)pyd_gemm_ukernel_mr(u), NR = (size_t)pyd_gemm_ukernel_nr(u);
-        /* Every mr: the kernels compile a variant for each few rows of a tail tile. */
-        const size_t nrs[] = {1, NR > 2 ? NR / 2 + 1 : 1, NR > 2 ? NR - 1 : 1, NR};
+        /* Every mr: the kernels compile a variant for each few rows of a tail tile. Every nr
+         * the stores treat apart: one lane, half the tile (a whole vector and an empty one on
+         * AVX2 and AVX-512), one past half, all but one, whole. */
+        const size_t nrs[] = {1, NR > 2 ? NR / 2 : 1, NR > 2 ? NR / 2 + 1 : 1, NR > 2 ? NR - 1 : 1,
+                              NR};
         int cases = 0;
         for (size_t mr = 1; mr <= MR; mr++) {
             for (size_t j = 0; j < sizeof nrs / sizeof nrs[0]; j++) {
