@@ -38,8 +38,9 @@ tile_6x16(size_t rows, size_t mr, size_t nr, size_t k, const float *a, size_t ld
         PYD_ROW6(PYD_FMA)
 #undef PYD_FMA
     }
-    /* Stored row by row from the accumulators (an array of them went through the stack: about
-     * 100 cycles a call, a third of a Winograd GEMM's call at 24 input channels). */
+    /* Stored row by row from the accumulators: an array of them went through the stack, 12
+     * spills and reloads a call, and a call at k = 24 (the level-1 decoder's first Winograd
+     * layer) took 1.10-1.13x its time now on a Zen 3. */
     const __m256 va = _mm256_set1_ps(alpha);
     const int act = activation == PYD_ACTIVATION_LEAKY_RELU;
     const __m256i m0 = lanes_below(nr < 8 ? nr : 8), m1 = lanes_below(nr > 8 ? nr - 8 : 0);
