@@ -241,6 +241,37 @@ def test_plan_sets_the_bands_of_chains():
     assert sizes[0] < sizes[1] < sizes[2]
 
 
+def test_wide_maps_get_bands_within_the_budget():
+    """A band's intermediate rows are held to 4 MiB (plan.c, BAND_BYTES), so that they stay in
+    the L2s: at 512x1024 a sixteenth of the level-1 decoder's map (16 rows, 18 in whole 6-row
+    tiles) would take 7.1 MB, so it gets the tiles that fit (6 rows, 2.4 MB), while the level-2
+    decoder, a 128x256 map, keeps the 18 rows the level-1 decoder has at 256x512. The outputs
+    agree with the layer-by-layer pass within float32 rounding (the bound of
+    test_plan_sets_the_bands_of_chains). The workspace is no larger than with 18 rows (its peak
+    is another step's there: 27.2 MB either way) and smaller than the layer-by-layer pass's."""
+    size = (512, 1024)
+    default = pydnet_engine.load_bytes(model_bytes(), threads=2)
+    decoder1 = {f"L1.estimator.disp{j}" for j in range(3, 7)}
+    decoder2 = {f"L2.estimator.disp{j}" for j in range(3, 7)}
+    channels = sum(default.info.decoder_channels[:3])
+    width = size[1] // 2
+    assert 6 * width * channels * 4 <= 4 << 20 < 12 * width * channels * 4
+    bands = band_rows(default, size)
+    assert bands == dict.fromkeys(decoder1, 6) | dict.fromkeys(decoder2, 18), bands
+    rows18 = pydnet_engine.load_bytes(model_bytes(), threads=2, plan="L1.estimator=rows18")
+    assert band_rows(rows18, size) == dict.fromkeys(decoder1 | decoder2, 18)
+    whole = pydnet_engine.load_bytes(
+        model_bytes(), threads=2, plan="L1.estimator=whole,L2.estimator=whole"
+    )
+    assert band_rows(whole, size) == {}
+    x = random_input(*size, seed=4)
+    ref = whole.run_network(x, 1)
+    for model in (default, rows18):
+        np.testing.assert_allclose(model.run_network(x, 1), ref, rtol=0, atol=1e-5)
+    sizes = [lib.pydnet_workspace_size(m._handle, 1, *size) for m in (default, rows18, whole)]
+    assert 0 < sizes[0] <= sizes[1] < sizes[2]
+
+
 def winograd_weight_bytes(model) -> dict[str, int]:
     """The bytes of each Winograd layer's weights as a pass transforms them into the workspace:
     alpha^2 frequencies of [cin][cout padded to the micro-kernel's width], then a zero row of that

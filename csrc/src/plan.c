@@ -115,8 +115,17 @@ static double band_utilization(const pyd_conv_layer *const *chain, int32_t count
  * take at most 8 MiB run whole, and so do those whose bands would keep fewer than 75% of the
  * rows busy: at 256x512 the level-2 decoder (6.3 MB) ran 8-13% slower in bands (a handoff to
  * the threads per member and band, on maps that mostly stay in L3 anyway), while the level-1
- * decoder (25 MB) costs 0-2%, for 12 MB less memory. `planned`, a band from the model's plan
- * (model.h), overrides the rule: pydnet_measure_plan measures the band on the machine. */
+ * decoder (25 MB) costs 0-2%, for 12 MB less memory. On wider maps a sixteenth of the rows
+ * would take more than those L2s: the bands are thinner there, as many rows as BAND_BYTES holds
+ * (rounded down to whole tiles, one tile at least; the busiest of those, even below 75%). At
+ * 512x1024 the level-1 decoder's 18 rows take 7.1 MB, its 6 rows 2.4 MB. Medians of 15
+ * alternating rounds of 3 passes on a Zen 5 whose host was busy (its other tenants share the
+ * L3): at 512x1024, 18 rows took 1.35-1.44x the time of 6 at 1 thread, 1.00-1.07x at 2; at
+ * 448x640 (6 rows there too) 0.97-1.16x; at 1024x2048, 36 rows 1.25x, at 1 and 2 threads.
+ * `planned`, a band from the model's plan (model.h), overrides the rule: pydnet_measure_plan
+ * measures the band on the machine. */
+#define BAND_BYTES ((uint64_t)4 << 20)
+
 static int32_t chain_band(const pyd_conv_layer *const *chain, int32_t count, int32_t h, int32_t w,
                           uint64_t row_bytes, int32_t planned) {
     int32_t tile = 1;
@@ -138,10 +147,18 @@ static int32_t chain_band(const pyd_conv_layer *const *chain, int32_t count, int
         return 0;
     }
     const int32_t least = h / 16 > 4 ? h / 16 : 4;
-    int32_t best = 0;
+    int32_t band = tile * (int32_t)div_up((uint64_t)least, (uint64_t)tile);
     double best_utilization = 0.75;
-    for (int32_t band = tile * (int32_t)div_up((uint64_t)least, (uint64_t)tile); band * 4 <= h;
-         band += tile) {
+    /* Rows of intermediates BAND_BYTES holds, in whole tiles. */
+    const uint64_t fit = BAND_BYTES / row_bytes;
+    const int32_t budget = (int32_t)(fit < (uint64_t)h ? fit : (uint64_t)h) / tile * tile;
+    if (budget < band) {
+        band = tile * (int32_t)div_up(4, (uint64_t)tile);
+        best_utilization = 0.0; /* a band within the budget, however busy, over no band */
+    }
+    const int32_t most = budget > band ? budget : band;
+    int32_t best = 0;
+    for (; band <= most && band * 4 <= h; band += tile) {
         const double one = band_utilization(chain, count, band, w, 1);
         const double two = band_utilization(chain, count, band, w, 2);
         const double u = one < two ? one : two;
