@@ -147,16 +147,18 @@ static int32_t chain_band(const pyd_conv_layer *const *chain, int32_t count, int
         return 0;
     }
     const int32_t least = h / 16 > 4 ? h / 16 : 4;
-    int32_t band = tile * (int32_t)div_up((uint64_t)least, (uint64_t)tile);
+    int32_t band = tile * (int32_t)div_up((uint64_t)least, (uint64_t)tile), most = h / 4;
     double best_utilization = 0.75;
-    /* Rows of intermediates BAND_BYTES holds, in whole tiles. */
+    /* Rows of intermediates BAND_BYTES holds, in whole tiles. Where that is less than a quarter
+     * of the map it bounds the band, down to one tile, and a band within it, however busy, is
+     * taken over none (the whole map's layers, past the budget many times). */
     const uint64_t fit = BAND_BYTES / row_bytes;
     const int32_t budget = (int32_t)(fit < (uint64_t)h ? fit : (uint64_t)h) / tile * tile;
-    if (budget < band) {
-        band = tile * (int32_t)div_up(4, (uint64_t)tile);
-        best_utilization = 0.0; /* a band within the budget, however busy, over no band */
+    if (budget < most) {
+        band = budget < band ? tile * (int32_t)div_up(4, (uint64_t)tile) : band;
+        most = budget > band ? budget : band;
+        best_utilization = 0.0;
     }
-    const int32_t most = budget > band ? budget : band;
     int32_t best = 0;
     for (; band <= most && band * 4 <= h; band += tile) {
         const double one = band_utilization(chain, count, band, w, 1);
