@@ -134,17 +134,24 @@ static void zero_runs(float *dst, size_t dst_step, size_t count, size_t n) {
 #undef PYD_ZERO_RUNS
 }
 
+/* The entries [*lo, *hi) of `entries` input columns from column `first` on that lie inside the
+ * input's columns (*lo <= *hi). */
+static void inside_columns(const pyd_conv3x3_shape *s, int64_t first, size_t entries, size_t *lo,
+                           size_t *hi) {
+    *lo = first < 0 ? (size_t)-first : 0;
+    const int64_t right = (int64_t)s->in_width - first;
+    const size_t end = right < 0 ? 0 : (size_t)right < entries ? (size_t)right : entries;
+    *hi = end < *lo ? *lo : end;
+}
+
 /* The column stack of output row oy: `entries` entries from input column ix_lo on, each the taps
  * of rows oy * stride - pad_top + 0..2 (3 * cin floats). Bounds are checked once a row, not a
  * tap: the first layer's 8-bit taps took nearly half its time gathered one by one. */
 static void stack_columns(const pyd_conv3x3_shape *s, const void *input, int32_t oy, int32_t ix_lo,
                           size_t entries, float *stack) {
     const size_t cin = (size_t)s->in_channels, width = 3 * cin, row_stride = row_elements(s);
-    /* Entries [lo, hi) are inside the input's columns. */
-    const size_t lo = ix_lo < 0 ? (size_t)-ix_lo : 0;
-    const int64_t right = (int64_t)s->in_width - ix_lo;
-    size_t hi = right < 0 ? 0 : (size_t)right < entries ? (size_t)right : entries;
-    hi = hi < lo ? lo : hi;
+    size_t lo, hi;
+    inside_columns(s, ix_lo, entries, &lo, &hi);
     for (int32_t ky = 0; ky < 3; ky++) {
         const int32_t iy = oy * s->stride - s->pad_top + ky;
         float *slot = stack + (size_t)ky * cin;
@@ -192,11 +199,8 @@ static void row_inputs(const pyd_conv3x3_shape *s, const void *input, int32_t oy
                        size_t entries, float *scratch, const float *in[3]) {
     const size_t cin = (size_t)s->in_channels, row_stride = row_elements(s);
     const int64_t ix0 = (int64_t)ox * s->stride - s->pad_left;
-    /* Columns [lo, hi) of the call are inside the input's columns. */
-    const size_t lo = ix0 < 0 ? (size_t)-ix0 : 0;
-    const int64_t right = (int64_t)s->in_width - ix0;
-    size_t hi = right < 0 ? 0 : (size_t)right < entries ? (size_t)right : entries;
-    hi = hi < lo ? lo : hi;
+    size_t lo, hi;
+    inside_columns(s, ix0, entries, &lo, &hi);
     const int direct = s->in_format == PYD_INPUT_F32 && s->in_stride == s->in_channels &&
                        lo == 0 && hi == entries;
     for (int32_t ky = 0; ky < 3; ky++) {
