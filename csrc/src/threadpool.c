@@ -72,6 +72,7 @@
 #include "threadpool.h"
 
 #include <errno.h>
+#include <fcntl.h>
 #include <pthread.h>
 #include <sched.h>
 #include <signal.h>
@@ -111,7 +112,14 @@
  * a Zen 5, 0.99-1.18x before); a second (CALM_NS) without one starts it over. A straggler costs
  * a whole time slice (milliseconds) at every layer, which made two threads slower than one
  * beside one busy process per core; one thread is never slower than that. Idle, a wait lasts at
- * most about one item; a lone long one (a hypervisor's pause) does not trigger the fallback. */
+ * most about one item; a lone long one (a hypervisor's pause) does not trigger the fallback.
+ * Where the system's run queue also shows other threads on every core but one (one_core_left),
+ * the caller alone has a core and the crew would share one: the first straggler starts the
+ * fallback, and the first job after its end reads the run queue again and, if that is still so,
+ * starts the next without trying the workers. Those tries (a straggler each) had cost 1.09-1.12x
+ * the 1-thread time beside one busy process on a Zen 5; with the reading, 1.01-1.06x, as the
+ * caller alone (four runs of 20 alternating rounds in one process). Beside one busy process per
+ * core, where the crew's share beats the caller's, the reading says no and nothing changes. */
 #define STRAGGLER_NS 1000000u
 #define STRAGGLER_WINDOW_NS 100000000u
 #define SOLO_MIN_NS 25000000u
@@ -164,7 +172,9 @@ struct pyd_threadpool {
     _Atomic uint64_t solo_until;    /* now_ns() until which jobs run on the caller alone */
     _Atomic uint64_t straggled;     /* now_ns() of the last straggler, 0 for none */
     _Atomic uint64_t solo_ns;       /* the next fallback's length */
+    _Atomic uint64_t crowd_until;   /* solo_until, if one_core_left started that fallback */
     uint32_t threads;
+    uint32_t cpus;          /* online, if this process may run on all of them; else 0 */
     /* Replaced only by the lock's holder. Atomic because a fork may copy the pool at any point of
      * a replacement, and the child must then see either no crew or a complete one. */
     _Atomic(crew *) crew;
@@ -414,7 +424,17 @@ pyd_threadpool *pyd_threadpool_create(uint32_t threads) {
     atomic_init(&pool->solo_until, 0);
     atomic_init(&pool->straggled, 0);
     atomic_init(&pool->solo_ns, SOLO_MIN_NS);
+    atomic_init(&pool->crowd_until, 0);
     pool->threads = threads > 0 ? threads : 1;
+    pool->cpus = 0;
+#if defined(__linux__)
+    /* The run queue counts every CPU's threads: it speaks for this process's cores only if the
+     * process may run on all of them. */
+    const long online = sysconf(_SC_NPROCESSORS_ONLN);
+    if (online > 0 && online <= INT32_MAX && pyd_threadpool_cpus() == (uint32_t)online) {
+        pool->cpus = (uint32_t)online;
+    }
+#endif
     crew *c = NULL;
     if (pool->threads > 1) {
         process_words *page = wiped_page(&pool->page);
@@ -473,23 +493,126 @@ static int try_lock(pyd_threadpool *pool, pid_t self) {
     }
 }
 
-/* A straggler at time `now` (the pool's lock held): the second within the window starts a
- * fallback to the caller alone (see STRAGGLER_NS). */
-static void straggler(pyd_threadpool *pool, uint64_t now) {
+int pyd_threadpool_parse_runnable(const char *text, uint32_t *runnable) {
+    /* "0.52 0.58 0.59 2/123 4567": the fourth field's numerator (proc(5), /proc/loadavg) */
+    const char *p = text;
+    for (int field = 0; field < 3; field++) {
+        while (*p == ' ') {
+            p++;
+        }
+        if (*p == '\0' || *p == ' ') {
+            return 0;
+        }
+        while (*p != '\0' && *p != ' ') {
+            p++;
+        }
+    }
+    while (*p == ' ') {
+        p++;
+    }
+    uint64_t n = 0;
+    const char *digits = p;
+    while (*p >= '0' && *p <= '9' && n <= UINT32_MAX) {
+        n = 10 * n + (uint64_t)(*p - '0');
+        p++;
+    }
+    if (p == digits || *p != '/' || n > UINT32_MAX) {
+        return 0;
+    }
+    *runnable = (uint32_t)n;
+    return 1;
+}
+
+int pyd_threadpool_one_core_left(uint32_t runnable, uint32_t own, uint32_t cpus) {
+    /* Others hold every core but one: the caller alone has a core, two threads share one. */
+    const uint32_t others = runnable > own ? runnable - own : 0;
+    return cpus >= 2 && others >= 1 && others == cpus - 1;
+}
+
+/* 1 if, by the system's run queue now, exactly one core is left to the pool; 0 if not or if the
+ * system does not say (not Linux, no /proc, a process allowed fewer CPUs than are online). The
+ * pool's own runnable threads are the caller and the workers not asleep. */
+static int one_core_left(const pyd_threadpool *pool, crew *c) {
+#if defined(__linux__)
+    if (pool->cpus < 2) {
+        return 0;
+    }
+    const int fd = open("/proc/loadavg", O_RDONLY | O_CLOEXEC);
+    if (fd < 0) {
+        return 0;
+    }
+    char text[128];
+    const ssize_t n = read(fd, text, sizeof text - 1);
+    close(fd);
+    uint32_t runnable;
+    if (n <= 0) {
+        return 0;
+    }
+    text[n] = '\0';
+    if (!pyd_threadpool_parse_runnable(text, &runnable)) {
+        return 0;
+    }
+    const uint32_t asleep = atomic_load_explicit(&c->sleepers, memory_order_relaxed);
+    const uint32_t own = 1 + (c->workers > asleep ? c->workers - asleep : 0);
+    return pyd_threadpool_one_core_left(runnable, own, pool->cpus);
+#else
+    (void)pool;
+    (void)c;
+    return 0;
+#endif
+}
+
+/* Starts a fallback to the caller alone at time `now`, for the current length, and doubles the
+ * next one's (up to SOLO_MAX_NS). */
+static void fall_back(pyd_threadpool *pool, uint64_t now, uint64_t length) {
+    atomic_store_explicit(&pool->solo_until, now + length, memory_order_relaxed);
+    length = 2 * length < SOLO_MAX_NS ? 2 * length : SOLO_MAX_NS;
+    atomic_store_explicit(&pool->solo_ns, length, memory_order_relaxed);
+}
+
+/* A straggler at time `now` (the pool's lock held): the second within the window, or the first
+ * where one core is left to the pool, starts a fallback to the caller alone (see STRAGGLER_NS). */
+static void straggler(pyd_threadpool *pool, crew *c, uint64_t now) {
     const uint64_t last = atomic_load_explicit(&pool->straggled, memory_order_relaxed);
     atomic_store_explicit(&pool->straggled, now, memory_order_relaxed);
     uint64_t length = atomic_load_explicit(&pool->solo_ns, memory_order_relaxed);
     if (last == 0 || now - last > CALM_NS) {
         length = SOLO_MIN_NS;
     }
-    /* The second within the window, or the first right after a fallback ended. */
+    /* One core left; else the second within the window, or the first right after a fallback
+     * ended. */
     const uint64_t until = atomic_load_explicit(&pool->solo_until, memory_order_relaxed);
-    if ((last != 0 && now - last <= STRAGGLER_WINDOW_NS) ||
-        (until != 0 && now >= until && now - until <= STRAGGLER_WINDOW_NS)) {
-        atomic_store_explicit(&pool->solo_until, now + length, memory_order_relaxed);
-        length = 2 * length < SOLO_MAX_NS ? 2 * length : SOLO_MAX_NS;
+    if (one_core_left(pool, c)) {
+        fall_back(pool, now, length);
+        atomic_store_explicit(&pool->crowd_until, now + length, memory_order_relaxed);
+    } else if ((last != 0 && now - last <= STRAGGLER_WINDOW_NS) ||
+               (until != 0 && now >= until && now - until <= STRAGGLER_WINDOW_NS)) {
+        fall_back(pool, now, length);
+        atomic_store_explicit(&pool->crowd_until, 0, memory_order_relaxed);
+    } else {
+        atomic_store_explicit(&pool->solo_ns, length, memory_order_relaxed);
     }
-    atomic_store_explicit(&pool->solo_ns, length, memory_order_relaxed);
+}
+
+/* Whether the caller runs this job alone (the pool's lock held, `now` its start): during a
+ * fallback, and after one that began because one core was left to the pool, while that is still
+ * so (read once, by the first job after its end). */
+static int still_alone(pyd_threadpool *pool, crew *c, uint64_t now) {
+    const uint64_t until = atomic_load_explicit(&pool->solo_until, memory_order_relaxed);
+    if (now < until) {
+        return 1;
+    }
+    if (until == 0 || atomic_load_explicit(&pool->crowd_until, memory_order_relaxed) != until) {
+        return 0;
+    }
+    atomic_store_explicit(&pool->crowd_until, 0, memory_order_relaxed);
+    if (!one_core_left(pool, c)) {
+        return 0;
+    }
+    const uint64_t length = atomic_load_explicit(&pool->solo_ns, memory_order_relaxed);
+    fall_back(pool, now, length);
+    atomic_store_explicit(&pool->crowd_until, now + length, memory_order_relaxed);
+    return 1;
 }
 
 static void run_alone(pyd_task_fn fn, void *context, size_t items) {
@@ -521,10 +644,10 @@ void pyd_threadpool_parallelize(pyd_threadpool *pool, pyd_task_fn fn, void *cont
         atomic_store_explicit(&pool->solo_until, 0, memory_order_relaxed); /* a new process */
         atomic_store_explicit(&pool->straggled, 0, memory_order_relaxed);
         atomic_store_explicit(&pool->solo_ns, SOLO_MIN_NS, memory_order_relaxed);
+        atomic_store_explicit(&pool->crowd_until, 0, memory_order_relaxed);
     }
     const uint64_t start = c != NULL && c->workers > 0 ? now_ns() : 0;
-    if (c == NULL || c->workers == 0 ||
-        start < atomic_load_explicit(&pool->solo_until, memory_order_relaxed)) {
+    if (c == NULL || c->workers == 0 || still_alone(pool, c, start)) {
         run_alone(fn, context, items);
     } else {
         const uint32_t generation = atomic_load_explicit(&c->epoch, memory_order_relaxed) + 1;
@@ -543,7 +666,7 @@ void pyd_threadpool_parallelize(pyd_threadpool *pool, pyd_task_fn fn, void *cont
         await_done(c, (uint32_t)items);
         const uint64_t end = now_ns(), waited = end - out_of_items;
         if (mine > 0 && waited > STRAGGLER_NS && waited > 3 * ((out_of_items - start) / mine)) {
-            straggler(pool, end);
+            straggler(pool, c, end);
         }
     }
     atomic_store_explicit(&pool->words->owner, 0, memory_order_release);

@@ -7,7 +7,8 @@
  * namespace where the child has its parent's pid (1), each child reaped with
  * a timeout so that a hang fails instead of blocking; pthread_create failures, injected
  * through the link (-Wl,--wrap=pthread_create, see the Makefile), at creation and in a child;
- * and the busy-machine fallback to the caller alone after a straggler.
+ * and the busy-machine fallback to the caller alone after stragglers, at the first one beside
+ * busy processes on every core but one (read from /proc/loadavg, whose parsing is tested too).
  *
  * Neither ThreadSanitizer nor qemu-user 7.2 supports threads created in the child of a
  * multi-threaded fork, so there the fork tests are skipped (fork_unsupported); they run in the
@@ -730,12 +731,216 @@ static void test_busy_machine_falls_back_to_the_caller(void) {
                   (unsigned)atomic_load(&j.on_worker));
     }
     if (set_up) {
-        /* Later, every thread again (a rendezvous needs both). */
+        /* Later, the worker runs items again. (Polled for up to a second rather than met at a
+         * rendezvous: should the host's own threads fill the run queue when the straggler
+         * comes, one_core_left extends the fallback once more, and a rendezvous would wait for
+         * the worker in vain.) */
         const struct timespec later = {0, 300 * 1000 * 1000};
         nanosleep(&later, NULL);
-        CHECK(run_meet(pool, 2, "after the fallback") == 0);
+        straggler_job j = {0, 0};
+        const double deadline = now_seconds() + 1.0;
+        while (atomic_load(&j.on_worker) == 0 && now_seconds() < deadline) {
+            pyd_threadpool_parallelize(pool, where_item, &j, 64);
+        }
+        CHECK_MSG(atomic_load(&j.on_worker) > 0, "after the fallback, the worker ran nothing");
     } else {
         check_skip("the host kept the test's own workers from running as the scenario needs");
+    }
+    pyd_threadpool_destroy(pool);
+}
+
+static void test_parse_runnable(void) {
+    static const struct {
+        const char *text;
+        int ok;
+        uint32_t runnable;
+    } cases[] = {
+        {"0.52 0.58 0.59 2/123 4567\n", 1, 2},
+        {"12.00 9.31 4.07 17/2048 99", 1, 17},
+        {"0.00 0.00 0.00 0/1 1", 1, 0},
+        {"0.00  0.00 0.00   4294967295/5 1", 1, 4294967295u},
+        {"0.00 0.00 0.00 4294967296/5 1", 0, 0},
+        {"0.00 0.00 0.00 99999999999999999999999/5 1", 0, 0},
+        {"0.00 0.00 0.00 /5 1", 0, 0},
+        {"0.00 0.00 0.00 x/5 1", 0, 0},
+        {"0.00 0.00 0.00 5 1", 0, 0},
+        {"0.00 0.00 0.00 5", 0, 0},
+        {"0.00 0.00 0.00", 0, 0},
+        {"0.00 0.00", 0, 0},
+        {"", 0, 0},
+    };
+    for (size_t i = 0; i < sizeof cases / sizeof cases[0]; i++) {
+        uint32_t runnable = 12345;
+        const int ok = pyd_threadpool_parse_runnable(cases[i].text, &runnable);
+        CHECK_MSG(ok == cases[i].ok, "'%s': %d", cases[i].text, ok);
+        CHECK_MSG(runnable == (ok ? cases[i].runnable : 12345u), "'%s': %u", cases[i].text,
+                  (unsigned)runnable);
+    }
+}
+
+static void test_one_core_left(void) {
+    static const uint32_t cases[][4] = {
+        /* runnable, own, cpus: one core left? */
+        {2, 1, 2, 1}, /* one busy process beside the caller on 2 cores */
+        {3, 2, 2, 1}, /* the same, with a worker runnable too */
+        {1, 1, 2, 0}, /* the pool alone */
+        {0, 1, 2, 0}, /* a count taken before the caller ran */
+        {3, 1, 2, 0}, /* one busy process per core: the workers' share is worth more */
+        {4, 1, 4, 1},
+        {3, 1, 4, 0}, /* two cores left: not the caller alone */
+        {5, 1, 4, 0},
+        {2, 1, 1, 0},
+        {2, 1, 0, 0},
+    };
+    for (size_t i = 0; i < sizeof cases / sizeof cases[0]; i++) {
+        const int left = pyd_threadpool_one_core_left(cases[i][0], cases[i][1], cases[i][2]);
+        CHECK_MSG(left == (int)cases[i][3], "runnable %u, own %u, cpus %u: %d", cases[i][0],
+                  cases[i][1], cases[i][2], left);
+    }
+}
+
+/* Spins, runnable all the time, until killed (or 30 s, should the test die first). */
+static void busy_child_main(void) {
+    const double end = now_seconds() + 30.0;
+    while (now_seconds() < end) {
+    }
+    _exit(0);
+}
+
+/* The threads runnable now by /proc/loadavg, or UINT32_MAX. */
+static uint32_t runnable_now(void) {
+    char text[128];
+    const int fd = open("/proc/loadavg", O_RDONLY);
+    if (fd < 0) {
+        return UINT32_MAX;
+    }
+    const ssize_t n = read(fd, text, sizeof text - 1);
+    close(fd);
+    uint32_t runnable;
+    if (n <= 0) {
+        return UINT32_MAX;
+    }
+    text[n] = '\0';
+    return pyd_threadpool_parse_runnable(text, &runnable) ? runnable : UINT32_MAX;
+}
+
+/* A worker's item that stays runnable (spinning) for 40 ms: a straggler the OS could run. */
+static void spinning_straggler_item(void *context, uint32_t thread, size_t item) {
+    (void)item;
+    straggler_job *j = context;
+    if (thread != 0) {
+        atomic_store(&j->worker_started, 1);
+        const double end = now_seconds() + 0.04;
+        while (now_seconds() < end) {
+        }
+        return;
+    }
+    const double deadline = now_seconds() + 2.0;
+    while (!atomic_load(&j->worker_started) && now_seconds() < deadline) {
+        sched_yield();
+    }
+}
+
+/* The online CPUs if the busy-machine tests can run here (Linux's /proc/loadavg, 2-8 online
+ * CPUs, all of them this process's, threads after fork), else 0 after marking the test skipped. */
+static uint32_t crowd_cpus(void) {
+    const long online = sysconf(_SC_NPROCESSORS_ONLN);
+    if (online < 2 || online > 8 || pyd_threadpool_cpus() != (uint32_t)online ||
+        runnable_now() == UINT32_MAX) {
+        check_skip("needs /proc/loadavg and 2-8 online CPUs, all of them this process's");
+        return 0;
+    }
+    return fork_unsupported() ? 0 : (uint32_t)online;
+}
+
+/* Starts n busy processes; returns how many started. */
+static uint32_t start_busy(pid_t *busy, uint32_t n) {
+    for (uint32_t i = 0; i < n; i++) {
+        fflush(stdout);
+        fflush(stderr);
+        busy[i] = fork();
+        if (busy[i] < 0) {
+            return i;
+        }
+        if (busy[i] == 0) {
+            busy_child_main();
+        }
+    }
+    return n;
+}
+
+static void stop_busy(const pid_t *busy, uint32_t n) {
+    for (uint32_t i = 0; i < n; i++) {
+        kill(busy[i], SIGKILL);
+        waitpid(busy[i], NULL, 0);
+    }
+}
+
+/* 1 if, after a pause for the pool's worker to fall asleep, the run queue holds `runnable`
+ * threads. */
+static int settled_at(uint32_t runnable) {
+    const struct timespec settle = {0, 5 * 1000 * 1000};
+    nanosleep(&settle, NULL);
+    return runnable_now() == runnable;
+}
+
+/* Beside busy processes on every core but one, a fresh pool's first straggler starts the
+ * fallback (the rule of two within 100 ms would not yet), the fallback is extended when it ends
+ * while they run, and once they are gone every thread runs again. A host whose own noise keeps
+ * the run queue from showing the scenario in five tries skips. */
+static void test_one_core_left_falls_back_at_once(void) {
+    const uint32_t cpus = crowd_cpus();
+    if (cpus == 0) {
+        return;
+    }
+    pid_t busy[8];
+    const uint32_t started = start_busy(busy, cpus - 1);
+    int set_up = 0, fell_back = 0, extended = 0;
+    pyd_threadpool *pool = NULL;
+    for (int attempt = 0; attempt < 5 && started == cpus - 1 && !fell_back; attempt++) {
+        pyd_threadpool_destroy(pool);
+        pool = pyd_threadpool_create(2);
+        if (pool == NULL) {
+            CHECK_MSG(0, "no pool");
+            break;
+        }
+        straggler_job j = {0, 0};
+        if (run_meet(pool, 2, "before the straggler") == 0 && settled_at(cpus)) {
+            atomic_store(&j.worker_started, 0);
+            pyd_threadpool_parallelize(pool, spinning_straggler_item, &j, 2);
+            if (atomic_load(&j.worker_started)) {
+                set_up = 1;
+                pyd_threadpool_parallelize(pool, where_item, &j, 64);
+                fell_back = atomic_load(&j.on_worker) == 0;
+                /* Past the first fallback (25 ms), still beside the busy processes. */
+                const struct timespec pause = {0, 40 * 1000 * 1000};
+                nanosleep(&pause, NULL);
+                atomic_store(&j.on_worker, 0);
+                pyd_threadpool_parallelize(pool, where_item, &j, 64);
+                extended = atomic_load(&j.on_worker) == 0;
+            }
+        }
+    }
+    stop_busy(busy, started);
+    if (!set_up) {
+        check_skip("the run queue never showed just the busy processes and the test");
+    } else {
+        CHECK_MSG(fell_back, "one straggler beside %u busy processes did not start the fallback",
+                  cpus - 1);
+        CHECK_MSG(!fell_back || extended, "the fallback was not extended beside busy processes");
+    }
+    if (fell_back && pool != NULL) {
+        /* Alone again: the extended fallback (50 ms) ends, finds no busy process, and the
+         * workers run again (within a second, should the host's own threads fill the run queue
+         * at that moment and extend it once more). */
+        straggler_job j = {0, 0};
+        const double deadline = now_seconds() + 1.0;
+        while (atomic_load(&j.on_worker) == 0 && now_seconds() < deadline) {
+            const struct timespec pause = {0, 10 * 1000 * 1000};
+            nanosleep(&pause, NULL);
+            pyd_threadpool_parallelize(pool, where_item, &j, 64);
+        }
+        CHECK_MSG(atomic_load(&j.on_worker) > 0, "the workers ran nothing once alone again");
     }
     pyd_threadpool_destroy(pool);
 }
@@ -750,5 +955,8 @@ const test_case threadpool_tests[] = {
     {"fork_same_pid", test_fork_same_pid},
     {"pthread_create_failure", test_pthread_create_failure},
     {"busy_machine_falls_back_to_the_caller", test_busy_machine_falls_back_to_the_caller},
+    {"parse_runnable", test_parse_runnable},
+    {"one_core_left", test_one_core_left},
+    {"one_core_left_falls_back_at_once", test_one_core_left_falls_back_at_once},
     {NULL, NULL},
 };
