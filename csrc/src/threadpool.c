@@ -81,9 +81,7 @@
 #include <time.h>
 #include <unistd.h>
 
-#if defined(__linux__)
 #include <sys/mman.h>
-#endif
 #if defined(MADV_WIPEONFORK) && !defined(PYD_THREADPOOL_NO_WIPEONFORK)
 #define USE_WIPEONFORK 1
 #else
@@ -174,7 +172,6 @@ struct pyd_threadpool {
     _Atomic uint64_t solo_ns;       /* the next fallback's length */
     _Atomic uint64_t crowd_until;   /* solo_until, if one_core_left started that fallback */
     uint32_t threads;
-    uint32_t cpus;          /* online, if this process may run on all of them; else 0 */
     /* Replaced only by the lock's holder. Atomic because a fork may copy the pool at any point of
      * a replacement, and the child must then see either no crew or a complete one. */
     _Atomic(crew *) crew;
@@ -426,15 +423,6 @@ pyd_threadpool *pyd_threadpool_create(uint32_t threads) {
     atomic_init(&pool->solo_ns, SOLO_MIN_NS);
     atomic_init(&pool->crowd_until, 0);
     pool->threads = threads > 0 ? threads : 1;
-    pool->cpus = 0;
-#if defined(__linux__)
-    /* The run queue counts every CPU's threads: it speaks for this process's cores only if the
-     * process may run on all of them. */
-    const long online = sysconf(_SC_NPROCESSORS_ONLN);
-    if (online > 0 && online <= INT32_MAX && pyd_threadpool_cpus() == (uint32_t)online) {
-        pool->cpus = (uint32_t)online;
-    }
-#endif
     crew *c = NULL;
     if (pool->threads > 1) {
         process_words *page = wiped_page(&pool->page);
@@ -530,13 +518,18 @@ int pyd_threadpool_one_core_left(uint32_t runnable, uint32_t own, uint32_t cpus)
 }
 
 /* 1 if, by the system's run queue now, exactly one core is left to the pool; 0 if not or if the
- * system does not say (not Linux, no /proc, a process allowed fewer CPUs than are online). The
- * pool's own runnable threads are the caller and the workers not asleep. */
-static int one_core_left(const pyd_threadpool *pool, crew *c) {
+ * system does not say (not Linux, no /proc or a sandbox that refuses to open it, a process
+ * allowed fewer CPUs than are online, which the run queue counts all of). The pool's own
+ * runnable threads are the caller and the workers not asleep; a worker that fell asleep or woke
+ * during the reading makes that count unsure, and the answer 0. Read only after a straggler or at
+ * the end of a fallback, so the CPUs are looked up each time (affinity can change). */
+static int one_core_left(crew *c) {
 #if defined(__linux__)
-    if (pool->cpus < 2) {
+    const long online = sysconf(_SC_NPROCESSORS_ONLN);
+    if (online < 2 || online > INT32_MAX || pyd_threadpool_cpus() != (uint32_t)online) {
         return 0;
     }
+    const uint32_t asleep = atomic_load(&c->sleepers);
     const int fd = open("/proc/loadavg", O_RDONLY | O_CLOEXEC);
     if (fd < 0) {
         return 0;
@@ -549,14 +542,12 @@ static int one_core_left(const pyd_threadpool *pool, crew *c) {
         return 0;
     }
     text[n] = '\0';
-    if (!pyd_threadpool_parse_runnable(text, &runnable)) {
+    if (!pyd_threadpool_parse_runnable(text, &runnable) || atomic_load(&c->sleepers) != asleep) {
         return 0;
     }
-    const uint32_t asleep = atomic_load_explicit(&c->sleepers, memory_order_relaxed);
     const uint32_t own = 1 + (c->workers > asleep ? c->workers - asleep : 0);
-    return pyd_threadpool_one_core_left(runnable, own, pool->cpus);
+    return pyd_threadpool_one_core_left(runnable, own, (uint32_t)online);
 #else
-    (void)pool;
     (void)c;
     return 0;
 #endif
@@ -582,7 +573,7 @@ static void straggler(pyd_threadpool *pool, crew *c, uint64_t now) {
     /* One core left; else the second within the window, or the first right after a fallback
      * ended. */
     const uint64_t until = atomic_load_explicit(&pool->solo_until, memory_order_relaxed);
-    if (one_core_left(pool, c)) {
+    if (one_core_left(c)) {
         fall_back(pool, now, length);
         atomic_store_explicit(&pool->crowd_until, now + length, memory_order_relaxed);
     } else if ((last != 0 && now - last <= STRAGGLER_WINDOW_NS) ||
@@ -606,7 +597,7 @@ static int still_alone(pyd_threadpool *pool, crew *c, uint64_t now) {
         return 0;
     }
     atomic_store_explicit(&pool->crowd_until, 0, memory_order_relaxed);
-    if (!one_core_left(pool, c)) {
+    if (!one_core_left(c)) {
         return 0;
     }
     const uint64_t length = atomic_load_explicit(&pool->solo_ns, memory_order_relaxed);

@@ -16,9 +16,10 @@
  * items) comes twice within 100 ms, the pool runs its jobs on the caller alone for 25 ms, then
  * tries every thread again, the next fallback twice as long (up to 400 ms) while the stragglers
  * keep coming (so two threads are not slower than one beside a busy process per core). On Linux,
- * where the run queue (/proc/loadavg) shows other threads holding every core but one, the first
- * such wait starts the fallback and a fallback that ends is extended without trying the workers.
- * The items and the results are the same either way.
+ * where the run queue (/proc/loadavg, read after such a wait) shows other threads holding every
+ * core but one, the first such wait starts the fallback, and at its end the queue is read again:
+ * while that is still so, the next fallback starts without trying the workers. The items and the
+ * results are the same either way.
  *
  * Ownership: the model owns one pool, created at load with the model's thread count, and every
  * inference on the model uses it (see internal.h). One job runs on a pool at a time: a caller that
@@ -77,8 +78,8 @@ void pyd_threadpool_parallelize(pyd_threadpool *pool, pyd_task_fn fn, void *cont
 void pyd_threadpool_run(uint32_t threads, pyd_task_fn fn, void *context, size_t items);
 
 /* The busy-machine rule's two parts, for the tests. pyd_threadpool_parse_runnable reads the
- * threads runnable now from the text of /proc/loadavg (its fourth field, "runnable/total"): 1 and
- * *runnable on success, 0 if the text is not in that form. pyd_threadpool_one_core_left: 1 if,
+ * threads runnable now from the NUL-terminated text of /proc/loadavg (the numerator of its fourth
+ * field, "runnable/total"): 1 and *runnable on success, 0 if the text is not in that form. pyd_threadpool_one_core_left: 1 if,
  * of `runnable` threads on `cpus` CPUs, the `own` threads of the pool aside, the others hold
  * every core but one (at least one of them), else 0. */
 int pyd_threadpool_parse_runnable(const char *text, uint32_t *runnable);

@@ -26,6 +26,9 @@
 #include <string.h>
 #include <sys/mman.h>
 #include <sys/wait.h>
+#if defined(__linux__)
+#include <sys/prctl.h>
+#endif
 #include <time.h>
 #include <unistd.h>
 
@@ -700,6 +703,8 @@ static int straggle(pyd_threadpool *pool, straggler_job *j) {
     return atomic_load(&j->worker_started);
 }
 
+static int workers_run_again(pyd_threadpool *pool);
+
 static void test_busy_machine_falls_back_to_the_caller(void) {
     pyd_threadpool *pool = pyd_threadpool_create(2);
     if (pool == NULL) {
@@ -737,12 +742,7 @@ static void test_busy_machine_falls_back_to_the_caller(void) {
          * the worker in vain.) */
         const struct timespec later = {0, 300 * 1000 * 1000};
         nanosleep(&later, NULL);
-        straggler_job j = {0, 0};
-        const double deadline = now_seconds() + 1.0;
-        while (atomic_load(&j.on_worker) == 0 && now_seconds() < deadline) {
-            pyd_threadpool_parallelize(pool, where_item, &j, 64);
-        }
-        CHECK_MSG(atomic_load(&j.on_worker) > 0, "after the fallback, the worker ran nothing");
+        CHECK_MSG(workers_run_again(pool) != 0, "after the fallback, the worker ran nothing");
     } else {
         check_skip("the host kept the test's own workers from running as the scenario needs");
     }
@@ -799,8 +799,15 @@ static void test_one_core_left(void) {
     }
 }
 
-/* Spins, runnable all the time, until killed (or 30 s, should the test die first). */
-static void busy_child_main(void) {
+/* Spins, runnable all the time, until killed: by the test, or by the kernel when the test dies
+ * (else after 30 s). */
+static void busy_child_main(pid_t parent) {
+#if defined(__linux__)
+    prctl(PR_SET_PDEATHSIG, SIGKILL);
+#endif
+    if (getppid() != parent) { /* the test died before the line above */
+        _exit(0);
+    }
     const double end = now_seconds() + 30.0;
     while (now_seconds() < end) {
     }
@@ -855,6 +862,7 @@ static uint32_t crowd_cpus(void) {
 
 /* Starts n busy processes; returns how many started. */
 static uint32_t start_busy(pid_t *busy, uint32_t n) {
+    const pid_t parent = getpid();
     for (uint32_t i = 0; i < n; i++) {
         fflush(stdout);
         fflush(stderr);
@@ -863,7 +871,7 @@ static uint32_t start_busy(pid_t *busy, uint32_t n) {
             return i;
         }
         if (busy[i] == 0) {
-            busy_child_main();
+            busy_child_main(parent);
         }
     }
     return n;
@@ -884,10 +892,37 @@ static int settled_at(uint32_t runnable) {
     return runnable_now() == runnable;
 }
 
+/* Runs `items` where_items on the pool; whether every one ran on the caller. */
+static int all_on_caller(pyd_threadpool *pool, size_t items) {
+    straggler_job j = {0, 0};
+    pyd_threadpool_parallelize(pool, where_item, &j, items);
+    return atomic_load(&j.on_worker) == 0;
+}
+
+/* Polls, for up to 3 s, until a job of the pool runs an item on a worker: 1 if one did, else 0
+ * (after marking the test skipped if other threads were runnable then, -1). */
+static int workers_run_again(pyd_threadpool *pool) {
+    const double deadline = now_seconds() + 3.0;
+    while (now_seconds() < deadline) {
+        if (!all_on_caller(pool, 64)) {
+            return 1;
+        }
+        const struct timespec pause = {0, 10 * 1000 * 1000};
+        nanosleep(&pause, NULL);
+    }
+    if (runnable_now() > 1) {
+        check_skip("other threads kept the run queue full after the busy processes");
+        return -1;
+    }
+    return 0;
+}
+
 /* Beside busy processes on every core but one, a fresh pool's first straggler starts the
  * fallback (the rule of two within 100 ms would not yet), the fallback is extended when it ends
- * while they run, and once they are gone every thread runs again. A host whose own noise keeps
- * the run queue from showing the scenario in five tries skips. */
+ * while they run, and once they are gone the workers run again. An attempt counts only if the
+ * run queue held just the busy processes and the test before and after each step; other
+ * threads that come and go (a loaded host) make attempts not count, and a test with no attempt
+ * that counts in ten skips. It fails on two attempts that count and fail, with none that passes. */
 static void test_one_core_left_falls_back_at_once(void) {
     const uint32_t cpus = crowd_cpus();
     if (cpus == 0) {
@@ -895,9 +930,10 @@ static void test_one_core_left_falls_back_at_once(void) {
     }
     pid_t busy[8];
     const uint32_t started = start_busy(busy, cpus - 1);
-    int set_up = 0, fell_back = 0, extended = 0;
+    int counted = 0, failed = 0, passed = 0, fell_back = 0, extended = 0;
     pyd_threadpool *pool = NULL;
-    for (int attempt = 0; attempt < 5 && started == cpus - 1 && !fell_back; attempt++) {
+    for (int attempt = 0; attempt < 10 && started == cpus - 1 && !passed && failed < 2;
+         attempt++) {
         pyd_threadpool_destroy(pool);
         pool = pyd_threadpool_create(2);
         if (pool == NULL) {
@@ -905,42 +941,46 @@ static void test_one_core_left_falls_back_at_once(void) {
             break;
         }
         straggler_job j = {0, 0};
-        if (run_meet(pool, 2, "before the straggler") == 0 && settled_at(cpus)) {
-            atomic_store(&j.worker_started, 0);
-            pyd_threadpool_parallelize(pool, spinning_straggler_item, &j, 2);
-            if (atomic_load(&j.worker_started)) {
-                set_up = 1;
-                pyd_threadpool_parallelize(pool, where_item, &j, 64);
-                fell_back = atomic_load(&j.on_worker) == 0;
-                /* Past the first fallback (25 ms), still beside the busy processes. */
-                const struct timespec pause = {0, 40 * 1000 * 1000};
-                nanosleep(&pause, NULL);
-                atomic_store(&j.on_worker, 0);
-                pyd_threadpool_parallelize(pool, where_item, &j, 64);
-                extended = atomic_load(&j.on_worker) == 0;
-            }
+        if (run_meet(pool, 2, "before the straggler") != 0 || !settled_at(cpus)) {
+            continue;
         }
+        pyd_threadpool_parallelize(pool, spinning_straggler_item, &j, 2);
+        if (!atomic_load(&j.worker_started)) {
+            continue;
+        }
+        const int first = all_on_caller(pool, 64);
+        if (!settled_at(cpus)) {
+            continue;
+        }
+        /* Past the first fallback (25 ms), still beside the busy processes. */
+        const struct timespec pause = {0, 40 * 1000 * 1000};
+        nanosleep(&pause, NULL);
+        if (runnable_now() != cpus) {
+            continue;
+        }
+        const int second = all_on_caller(pool, 64);
+        if (!settled_at(cpus)) {
+            continue;
+        }
+        counted++;
+        fell_back = first;
+        extended = second;
+        passed = first && second;
+        failed += !passed;
     }
     stop_busy(busy, started);
-    if (!set_up) {
-        check_skip("the run queue never showed just the busy processes and the test");
+    if (counted == 0) {
+        check_skip("the run queue never held just the busy processes and the test");
     } else {
-        CHECK_MSG(fell_back, "one straggler beside %u busy processes did not start the fallback",
-                  cpus - 1);
-        CHECK_MSG(!fell_back || extended, "the fallback was not extended beside busy processes");
+        CHECK_MSG(passed || fell_back,
+                  "one straggler beside %u busy processes did not start the fallback", cpus - 1);
+        CHECK_MSG(passed || !fell_back || extended,
+                  "the fallback was not extended beside busy processes");
     }
-    if (fell_back && pool != NULL) {
+    if (passed) {
         /* Alone again: the extended fallback (50 ms) ends, finds no busy process, and the
-         * workers run again (within a second, should the host's own threads fill the run queue
-         * at that moment and extend it once more). */
-        straggler_job j = {0, 0};
-        const double deadline = now_seconds() + 1.0;
-        while (atomic_load(&j.on_worker) == 0 && now_seconds() < deadline) {
-            const struct timespec pause = {0, 10 * 1000 * 1000};
-            nanosleep(&pause, NULL);
-            pyd_threadpool_parallelize(pool, where_item, &j, 64);
-        }
-        CHECK_MSG(atomic_load(&j.on_worker) > 0, "the workers ran nothing once alone again");
+         * workers run again. */
+        CHECK_MSG(workers_run_again(pool) != 0, "the workers ran nothing once alone again");
     }
     pyd_threadpool_destroy(pool);
 }
