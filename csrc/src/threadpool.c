@@ -520,33 +520,41 @@ int pyd_threadpool_one_core_left(uint32_t runnable, uint32_t own, uint32_t cpus)
 /* 1 if, by the system's run queue now, exactly one core is left to the pool; 0 if not or if the
  * system does not say (not Linux, no /proc or a sandbox that refuses to open it, a process
  * allowed fewer CPUs than are online, which the run queue counts all of). The pool's own
- * runnable threads are the caller and the workers not asleep; a worker that fell asleep or woke
- * during the reading makes that count unsure, and the answer 0. Read only after a straggler or at
- * the end of a fallback, so the CPUs are looked up each time (affinity can change). */
+ * runnable threads are the caller and the workers not asleep; a worker that fell asleep during
+ * the reading makes that count unsure, and the reading is taken again. Read only after a
+ * straggler or at the end of a fallback, so the CPUs are looked up each time (affinity can
+ * change). */
 static int one_core_left(crew *c) {
 #if defined(__linux__)
     const long online = sysconf(_SC_NPROCESSORS_ONLN);
     if (online < 2 || online > INT32_MAX || pyd_threadpool_cpus() != (uint32_t)online) {
         return 0;
     }
-    const uint32_t asleep = atomic_load(&c->sleepers);
-    const int fd = open("/proc/loadavg", O_RDONLY | O_CLOEXEC);
-    if (fd < 0) {
-        return 0;
+    /* No job is published while the lock is held, so a worker only goes from polling to asleep,
+     * once: a reading during which one did is taken again, at most once a worker. */
+    for (uint32_t attempt = 0; attempt <= c->workers && attempt < 8; attempt++) {
+        const uint32_t asleep = atomic_load(&c->sleepers);
+        const int fd = open("/proc/loadavg", O_RDONLY | O_CLOEXEC);
+        if (fd < 0) {
+            return 0;
+        }
+        char text[128];
+        const ssize_t n = read(fd, text, sizeof text - 1);
+        close(fd);
+        uint32_t runnable;
+        if (n <= 0) {
+            return 0;
+        }
+        text[n] = '\0';
+        if (!pyd_threadpool_parse_runnable(text, &runnable)) {
+            return 0;
+        }
+        if (atomic_load(&c->sleepers) == asleep) {
+            const uint32_t own = 1 + (c->workers > asleep ? c->workers - asleep : 0);
+            return pyd_threadpool_one_core_left(runnable, own, (uint32_t)online);
+        }
     }
-    char text[128];
-    const ssize_t n = read(fd, text, sizeof text - 1);
-    close(fd);
-    uint32_t runnable;
-    if (n <= 0) {
-        return 0;
-    }
-    text[n] = '\0';
-    if (!pyd_threadpool_parse_runnable(text, &runnable) || atomic_load(&c->sleepers) != asleep) {
-        return 0;
-    }
-    const uint32_t own = 1 + (c->workers > asleep ? c->workers - asleep : 0);
-    return pyd_threadpool_one_core_left(runnable, own, (uint32_t)online);
+    return 0;
 #else
     (void)c;
     return 0;
